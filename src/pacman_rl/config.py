@@ -1,0 +1,349 @@
+"""Configuration: dataclasses with documented fields, YAML loading, ``--set`` overrides, validation.
+
+Owns the schema and the defaults (the paper's values). A YAML file may name a parent with
+``defaults: base.yaml`` (resolved next to the file) and then lists only what it changes. Every key
+is checked against the dataclasses: an unknown key or a wrong type raises ``ConfigError`` with one
+line naming the key. This module must not import the simulator or torch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from pacman_rl import PROJECT_ROOT
+
+CONFIG_DIR = PROJECT_ROOT / "configs"
+Range = tuple[float, float]
+
+
+class ConfigError(ValueError):
+    """A malformed config: the message is one line naming the file and key."""
+
+
+@dataclass
+class SimCfg:
+    """Physics of one world (SPEC §1, §2)."""
+
+    timestep: float = 0.005
+    """Physics step, s."""
+    substeps: int = 4
+    """Physics steps per control step (control at 1 / (timestep * substeps) = 50 Hz)."""
+    solver_iterations: int = 10
+    """Newton solver iterations."""
+    ls_iterations: int = 20
+    """Line-search iterations."""
+    nconmax: int = 48
+    """Contacts allocated per world (feet on the floor use ≈14; a hit and self-contacts a few)."""
+    njmax: int = 192
+    """Constraint rows allocated per world (pyramidal contacts take 4 rows each with condim 3)."""
+    self_collision: bool = True
+    """Robot collision geoms collide with each other (needed for the self-collision penalty)."""
+    ball_mass: float = 0.136
+    """Foam dodgeball mass, kg, whatever its radius."""
+    camera_fovy: float = 54.0
+    """Head camera vertical field of view, degrees (ZED Mini at VGA; SPEC §2)."""
+    camera_pitch: float = 20.0
+    """Head camera upward pitch about the torso's y axis, degrees."""
+    gimbal_range: float = 30.0
+    """Gimbal pitch range about the mount, ± degrees (used when the scene has the gimbal)."""
+
+
+@dataclass
+class ThrowCfg:
+    """Ball launcher (SPEC §3). Distances in m, angles in degrees, times in s."""
+
+    distribution: Literal["frontal", "omni"] = "frontal"
+    """Throw distribution: frontal (training and benchmark) or omni (SMP comparison)."""
+    standing_fraction: float = 0.2
+    """Share of worlds that stay ball-free for the whole episode (standing anchors)."""
+    interval: Range = (1.0, 4.0)
+    """Delay before the next throw, after the previous ball landed or left."""
+    up_fraction: float = 0.5
+    """Share of UP threats (the rest are DOWN)."""
+    radius: Range = (0.075, 0.125)
+    """Ball radius drawn per throw."""
+    distance: Range = (2.0, 3.0)
+    """Frontal: launch distance ahead along the robot's heading."""
+    lateral_angle: Range = (-25.0, 25.0)
+    """Frontal: bearing of the launch point from the heading."""
+    flight_time: Range = (0.58, 0.63)
+    """Frontal: planned flight time to the aim point."""
+    aim_noise: float = 0.1
+    """Standard deviation of the aim point per horizontal axis."""
+    velocity_lead: bool = True
+    """Lead the aim by the robot's base velocity times the flight time (training)."""
+    down_height: Range = (1.5, 2.3)
+    """DOWN: launch height (horizontal launch)."""
+    down_min_height: float = 0.05
+    """DOWN: the flight time is capped at the time to fall to this height."""
+    up_height: Range = (0.4, 0.9)
+    """UP: launch height."""
+    up_aim_height: Range = (0.9, 1.3)
+    """UP: arrival height at the aim point."""
+    omni_distance: Range = (8.0, 10.0)
+    """Omni: launch distance in any bearing."""
+    omni_height: Range = (1.5, 2.3)
+    """Omni: launch height."""
+    omni_speed: Range = (12.0, 15.0)
+    """Omni: launch speed."""
+    omni_down_aim_height: Range = (0.3, 0.7)
+    """Omni: DOWN arrival height (UP uses up_aim_height)."""
+    max_flight: float = 1.5
+    """A flight longer than this (s) ends the throw (the ball is taken out of play)."""
+
+
+@dataclass
+class RewardCfg:
+    """Reward weights (SPEC §7). Each term is multiplied by its weight and by the control step."""
+
+    distance_to_core: float = 1.0
+    link_cbf: float = 0.27
+    joint_cbf_correction: float = 0.1
+    joint_cbf_buffer: float = 1.0
+    amp_style: float = 0.5
+    station_hold: float = 0.3
+    stillness_when_safe: float = 0.5
+    action_rate_when_safe: float = -0.05
+    base_height: float = 1.0
+    angular_stability: float = 0.5
+    fall: float = -200.0
+    joint_acceleration: float = -2.5e-7
+    joint_limit: float = -10.0
+    action_rate: float = -0.01
+    foot_slip: float = -0.25
+    self_collision: float = -0.1
+    station_sigma: float = 1.5
+    """Station hold length scale, m."""
+    base_height_sigma: float = 0.3
+    """Base height length scale, m."""
+    self_collision_force: float = 10.0
+    """A self-contact counts when its normal force exceeds this, N."""
+    soft_joint_limit: float = 0.9
+    """Joint-limit penalty starts at this fraction of each joint's range about its centre."""
+
+
+@dataclass
+class EnvCfg:
+    """The dodge environment (SPEC §4, §5)."""
+
+    num_envs: int = 8192
+    """Parallel worlds."""
+    episode_length_s: float = 20.0
+    """Episode time-out, s."""
+    perception: Literal["state", "fixed_camera", "gimbal"] = "state"
+    """What the actor sees of the ball: ground-truth state, or the masked depth camera."""
+    barrier: Literal["none", "link_cbf", "joint_cbf", "joint_cbf_filter"] = "none"
+    """Barrier shaping (joint_cbf_filter is evaluation-only and reads ground-truth ball state)."""
+    history: int = 4
+    """Frames of proprioceptive history (term-major)."""
+    base_height_target: float = 0.76
+    """Desired pelvis height for the base-height reward, m."""
+    reset_joint_noise: float = 0.05
+    """Uniform noise on the joint angles at reset, ± rad."""
+    reset_yaw: bool = True
+    """Draw the initial heading uniformly (throws are relative to the heading)."""
+    fall_tilt: float = 80.0
+    """Fall: pelvis tilt from upright beyond this, degrees."""
+    fall_height: float = 0.45
+    """Fall: pelvis below this height at any instant, m."""
+    collapse_height: float = 0.55
+    """Fall: pelvis below this height for longer than collapse_time, m."""
+    collapse_time: float = 0.3
+    """Fall: sustained-collapse duration, s."""
+    throws: ThrowCfg = field(default_factory=ThrowCfg)
+    rewards: RewardCfg = field(default_factory=RewardCfg)
+
+
+@dataclass
+class Config:
+    """A whole run."""
+
+    device: Literal["auto", "cuda", "cpu"] = "auto"
+    """Where the worlds run: auto picks cuda when present."""
+    seed: int = 0
+    """Seed of every random stream of the run."""
+    sim: SimCfg = field(default_factory=SimCfg)
+    env: EnvCfg = field(default_factory=EnvCfg)
+
+
+# --------------------------------------------------------------------------------------------
+# loading
+
+
+def resolve_config_path(name: str | Path) -> Path:
+    """A path as given if it exists, else a bare name looked up in the project's ``configs/``."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    for candidate in (CONFIG_DIR / path, CONFIG_DIR / f"{path}.yaml"):
+        if candidate.is_file():
+            return candidate
+    raise ConfigError(f"config file not found: {name} (looked in . and {CONFIG_DIR})")
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: 'defaults' chain loops back to itself")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        line = getattr(getattr(err, "problem_mark", None), "line", None)
+        where = f" line {line + 1}" if line is not None else ""
+        raise ConfigError(f"{path}{where}: not valid YAML ({getattr(err, 'problem', err)})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(raw).__name__}")
+    parent = raw.pop("defaults", None)
+    if parent is None:
+        return raw
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: 'defaults' must be a file name")
+    parent_path = path.parent / parent
+    if not parent_path.is_file():
+        raise ConfigError(f"{path}: defaults file not found: {parent_path}")
+    return _merge(_read_yaml(parent_path, (*seen, path)), raw)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _parse_override(item: str) -> tuple[list[str], Any]:
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected key=value, e.g. env.num_envs=64")
+    key, _, text = item.partition("=")
+    try:
+        value = yaml.safe_load(text) if text.strip() else ""
+    except yaml.YAMLError:
+        value = text
+    return key.strip().split("."), value
+
+
+def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is Literal:
+        return "one of " + "|".join(map(str, typing.get_args(tp)))
+    if typing.get_origin(tp) is tuple:
+        return "a pair [low, high]"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    origin = typing.get_origin(tp)
+    bad = ConfigError(f"{source}: {key}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise bad
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != 2:
+            raise bad
+        return tuple(_coerce(v, float, key, source) for v in value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    if isinstance(tp, (type, types.GenericAlias)) and not isinstance(value, tp):
+        raise bad
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str, source: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(f"{source}: unknown key '{dotted}' (valid: {', '.join(sorted(names))})")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: {dotted}: expected a mapping of {tp.__name__} fields")
+            kwargs[key] = _build(tp, value, f"{dotted}.", source)
+        else:
+            kwargs[key] = _coerce(value, tp, dotted, source)
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict, source: str = "config") -> Config:
+    """Validate a nested mapping into a ``Config`` (unknown keys and wrong types raise)."""
+    cfg = _build(Config, data, "", source)
+    _check_ranges(cfg, source)
+    return cfg
+
+
+def _check_ranges(cfg: Config, source: str) -> None:
+    checks = {
+        "env.num_envs": cfg.env.num_envs >= 1,
+        "env.history": cfg.env.history >= 1,
+        "sim.substeps": cfg.sim.substeps >= 1,
+        "sim.timestep": cfg.sim.timestep > 0,
+        "env.throws.standing_fraction": 0.0 <= cfg.env.throws.standing_fraction <= 1.0,
+        "env.throws.up_fraction": 0.0 <= cfg.env.throws.up_fraction <= 1.0,
+    }
+    for key, ok in checks.items():
+        if not ok:
+            raise ConfigError(f"{source}: {key}: value out of range")
+    for section in (cfg.env.throws,):
+        for f in dataclasses.fields(section):
+            value = getattr(section, f.name)
+            if isinstance(value, tuple) and value[0] > value[1]:
+                raise ConfigError(f"{source}: env.throws.{f.name}: low {value[0]} > high {value[1]}")
+
+
+def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load a YAML config (path or bare name in ``configs/``) and apply ``key=value`` overrides."""
+    data: dict = {}
+    source = "overrides"
+    if name is not None:
+        path = resolve_config_path(name)
+        data = _read_yaml(path)
+        source = str(path)
+    for item in overrides:
+        keys, value = _parse_override(item)
+        node = data
+        for k in keys[:-1]:
+            nxt = node.setdefault(k, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {item!r}: '{k}' is not a section")
+            node = nxt
+        node[keys[-1]] = value
+    return config_from_dict(data, source)
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Plain nested dict (tuples as lists) for saving next to results and checkpoints."""
+
+    def conv(v):
+        if isinstance(v, tuple):
+            return list(v)
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+
+    return conv(dataclasses.asdict(cfg))

@@ -1,0 +1,361 @@
+"""DodgeEnv: the G1 dodgeball task as an ``rsl_rl.env.VecEnv`` over a ``BatchedSim``.
+
+Composes the simulator, the launcher and the reward table into one control step (README, "flow of
+one control step"): actions → position targets → physics → throws → terminations → rewards →
+masked auto-reset → observations. Shapes are (N, …) throughout and nothing in ``step()`` reads a
+tensor back to the host, so on CUDA a step is a graph launch plus fused torch work.
+
+Observation groups (TensorDict keys):
+- ``actor``: 4-frame proprioceptive history, term-major (SPEC §5), then the perception part
+  (state oracle: ball position and velocity relative to the pelvis in the heading frame);
+- ``critic``: the actor inputs plus privileged terms (``critic_layout`` lists them).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from pacman_rl.config import Config
+from pacman_rl.envs import rewards as R
+from pacman_rl.envs.launcher import Launcher
+from pacman_rl.robot import g1
+from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_to_matrix, rotate_inverse,
+                                 rotate_yaw_inverse, yaw_of, yaw_quat)
+from pacman_rl.sim.batched import BatchedSim
+from pacman_rl.sim.scene import BALL_PARK, build_model
+
+PROPRIO_TERMS: tuple[tuple[str, int], ...] = (
+    ("base_ang_vel", 3),
+    ("projected_gravity", 3),
+    ("command", 3),
+    ("joint_pos", g1.NUM_JOINTS),
+    ("joint_vel", g1.NUM_JOINTS),
+    ("last_action", g1.NUM_JOINTS),
+)
+"""Proprioceptive terms of one frame, in observation order (96 values)."""
+ORACLE_TERMS: tuple[tuple[str, int], ...] = (("ball_pos_h", 3), ("ball_vel_h", 3))
+
+
+@dataclass(frozen=True)
+class Slot:
+    """Where a term sits in the flat actor vector: ``start`` and its (frames × dim) size."""
+
+    start: int
+    frames: int
+    dim: int
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.frames * self.dim
+
+
+def actor_layout(history: int, perception: str = "state") -> dict[str, Slot]:
+    """Offsets of every actor term: history terms term-major (oldest → newest), then perception."""
+    layout, offset = {}, 0
+    for name, dim in PROPRIO_TERMS:
+        layout[name] = Slot(offset, history, dim)
+        offset += history * dim
+    if perception == "state":
+        for name, dim in ORACLE_TERMS:
+            layout[name] = Slot(offset, 1, dim)
+            offset += dim
+    else:
+        raise NotImplementedError(f"env.perception={perception!r}: perception mode not built yet "
+                                  "(only 'state' exists so far)")
+    return layout
+
+
+class DodgeEnv(VecEnv):
+    """N dodgeball worlds. ``freeze_robot=True`` holds every robot in its reset pose (the statue floor)."""
+
+    def __init__(self, cfg: Config, freeze_robot: bool = False):
+        env = cfg.env
+        if env.barrier != "none":
+            raise NotImplementedError(f"env.barrier={env.barrier!r}: barrier modes are not built yet "
+                                      "(only 'none' exists so far)")
+        self.cfg = cfg
+        self.layout = actor_layout(env.history, env.perception)
+        self.sim = BatchedSim(build_model(cfg.sim, gimbal=env.perception == "gimbal"), env.num_envs,
+                              cfg.device, cfg.sim.substeps, cfg.sim.nconmax, cfg.sim.njmax,
+                              cfg.env.rewards.self_collision_force)
+        self.device = self.sim.torch_device
+        self.num_envs = env.num_envs
+        self.num_actions = g1.NUM_JOINTS
+        self.dt = self.sim.control_dt
+        self.physics_dt = cfg.sim.timestep
+        self.max_episode_length = int(round(env.episode_length_s / self.dt))
+        self.freeze_robot = freeze_robot
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        if max(env.throws.radius) > self.sim.geom_size[0, self.sim.index.ball_geom, 0].item() + 1e-6:
+            raise ValueError(f"env.throws.radius: upper bound {env.throws.radius[1]} exceeds the "
+                             f"scene's compiled ball radius {self.sim.ball_radius[0].item():.3f} m")
+        self.launcher = Launcher(env.throws, self.num_envs, self.device, self.gen, self.dt)
+
+        dev, n, ix = self.device, self.num_envs, self.sim.index
+        f32 = dict(device=dev, dtype=torch.float32)
+        self._jq = torch.as_tensor(ix.joint_qpos, device=dev)
+        self._jv = torch.as_tensor(ix.joint_qvel, device=dev)
+        self._links = torch.as_tensor(ix.robot_bodies[1:], device=dev)  # robot bodies but the pelvis
+        self._feet = torch.as_tensor(ix.foot_bodies, device=dev)
+        self.default_joint_pos = torch.tensor(g1.DEFAULT_JOINT_POS, **f32)
+        self.action_scale = torch.tensor(g1.ACTION_SCALE, **f32)
+        lo, hi = torch.tensor(ix.joint_range, **f32).unbind(-1)
+        mid, half = (lo + hi) / 2, (hi - lo) / 2 * env.rewards.soft_joint_limit
+        self._soft_lo, self._soft_hi = mid - half, mid + half
+        self._robot_nq = ix.ball_qpos.start  # robot coordinates come first in qpos/qvel
+        self._robot_nv = ix.ball_qvel.start
+
+        self.actions = torch.zeros(n, self.num_actions, **f32)
+        self.last_actions = torch.zeros_like(self.actions)
+        self.commands = torch.zeros(n, 3, **f32)
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
+        self.home_xy = torch.zeros(n, 2, **f32)
+        self.collapse_time = torch.zeros(n, **f32)
+        self.reset_qpos = self.sim.default_qpos.expand(n, -1).clone()
+        nframe = sum(d for _, d in PROPRIO_TERMS)
+        self._history = torch.zeros(n, env.history, nframe, **f32)
+        self._history_perm = self._term_major_permutation(env.history)
+        self._reward_terms = self._reward_table()
+        self.episode_sums = {name: torch.zeros(n, **f32) for name in self._reward_terms}
+
+        self._reset(torch.ones(n, dtype=torch.bool, device=dev))
+        self.sim.forward()
+        self._obs = self._observations(torch.ones(n, dtype=torch.bool, device=dev))
+
+    # ------------------------------------------------------------------ layout
+
+    @staticmethod
+    def _term_major_permutation(history: int) -> torch.Tensor:
+        """Index map from the (frames × 96) history, frame-major, to term-major order."""
+        nframe = sum(d for _, d in PROPRIO_TERMS)
+        perm, offset = [], 0
+        for _, dim in PROPRIO_TERMS:
+            for f in range(history):
+                perm.extend(f * nframe + offset + k for k in range(dim))
+            offset += dim
+        return torch.tensor(perm)
+
+    @property
+    def num_actor_obs(self) -> int:
+        return max(s.stop for s in self.layout.values())
+
+    # ------------------------------------------------------------------ state read-outs
+
+    def _state(self) -> dict[str, torch.Tensor]:
+        sim, ix = self.sim, self.sim.index
+        qpos, qvel = sim.qpos, sim.qvel
+        quat = qpos[:, 3:7]
+        yaw = yaw_of(quat)
+        pelvis = qpos[:, 0:3]
+        ball_pos = qpos[:, ix.ball_qpos][:, :3]
+        ball_vel = qvel[:, ix.ball_qvel][:, :3]
+        return dict(
+            quat=quat, yaw=yaw, pelvis_pos_w=pelvis,
+            base_lin_vel_w=qvel[:, 0:3], base_ang_vel_b=qvel[:, 3:6],  # free joint: ω in the body frame
+            joint_pos=qpos[:, self._jq], joint_vel=qvel[:, self._jv],
+            ball_pos_w=ball_pos, ball_vel_w=ball_vel,
+        )
+
+    def _body_lin_vel_w(self, bodies: torch.Tensor) -> torch.Tensor:
+        """World linear velocity of body origins (N, B, 3) from com-based ``cvel``."""
+        cvel = self.sim.cvel[:, bodies]  # (N, B, 6) rot:lin at the robot's subtree com
+        com = self.sim.subtree_com[:, self.sim.index.root_body].unsqueeze(1)
+        return cvel[..., 3:] + torch.cross(cvel[..., :3], self.sim.xpos[:, bodies] - com, dim=-1)
+
+    # ------------------------------------------------------------------ VecEnv
+
+    def get_observations(self) -> TensorDict:
+        return self._obs
+
+    def step(self, actions: torch.Tensor):
+        if actions.shape != (self.num_envs, self.num_actions):
+            raise ValueError(f"actions: expected shape ({self.num_envs}, {self.num_actions}), "
+                             f"got {tuple(actions.shape)}")
+        sim, ix = self.sim, self.sim.index
+        self.last_actions.copy_(self.actions)
+        self.actions.copy_(actions)
+        q_target = self.default_joint_pos + self.action_scale * self.actions
+        if self.freeze_robot:
+            self._hold_reset_pose()
+        ctrl = sim.ctrl.clone()
+        ctrl[:, : self.num_actions] = q_target
+        sim.step(ctrl)
+        self.episode_length_buf += 1
+
+        st = self._state()
+        in_flight = self.launcher.in_flight.clone()
+        hit = in_flight & sim.ball_hit.bool()
+        fire, pos_w, vel_w, radius, park = self.launcher.update(
+            st["ball_pos_w"], sim.ball_floor.bool(), st["pelvis_pos_w"][:, :2], st["yaw"],
+            st["base_lin_vel_w"][:, :2], self.physics_dt)
+
+        # terminations
+        env = self.cfg.env
+        gravity_b = projected_gravity(st["quat"])
+        z = st["pelvis_pos_w"][:, 2]
+        low = z < env.collapse_height
+        self.collapse_time = torch.where(low, self.collapse_time + self.dt, torch.zeros_like(self.collapse_time))
+        tilted = -gravity_b[:, 2] < math.cos(math.radians(env.fall_tilt))
+        fall = tilted | (z < env.fall_height) | (self.collapse_time > env.collapse_time)
+        nan = ~(torch.isfinite(sim.qpos).all(-1) & torch.isfinite(sim.qvel).all(-1))
+        terminated = (hit | fall) & ~nan
+        time_out = (self.episode_length_buf >= self.max_episode_length) | nan
+
+        reward = self._rewards(st, in_flight, fall)
+
+        # ball writes: launches and parked balls (flight ended), then auto-reset
+        done = terminated | time_out
+        self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
+        extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done)}
+        self._reset(done)
+        sim.forward()
+        self._obs = self._observations(done)
+        return self._obs, reward, done, extras
+
+    # ------------------------------------------------------------------ pieces of the step
+
+    def _hold_reset_pose(self) -> None:
+        qpos, qvel = self.sim.qpos.clone(), self.sim.qvel.clone()
+        qpos[:, : self._robot_nq] = self.reset_qpos[:, : self._robot_nq]
+        qvel[:, : self._robot_nv] = 0.0
+        self.sim.qpos.copy_(qpos)
+        self.sim.qvel.copy_(qvel)
+
+    def _write_ball(self, fire, pos_w, vel_w, radius, park) -> None:
+        ix = self.sim.index
+        qpos, qvel = self.sim.qpos.clone(), self.sim.qvel.clone()
+        b = ix.ball_qpos.start
+        parked = torch.tensor([*BALL_PARK, 1.0, 0.0, 0.0, 0.0], device=self.device)
+        launch_q = torch.cat([pos_w, parked[3:].expand_as(qpos[:, b + 3 : b + 7])], dim=-1)
+        ball_q = torch.where(fire.unsqueeze(-1), launch_q, qpos[:, ix.ball_qpos])
+        ball_q = torch.where(park.unsqueeze(-1), parked.expand_as(ball_q), ball_q)
+        v = ix.ball_qvel.start
+        ball_v = torch.where(fire.unsqueeze(-1), torch.cat([vel_w, torch.zeros_like(vel_w)], -1), qvel[:, ix.ball_qvel])
+        ball_v = torch.where(park.unsqueeze(-1), torch.zeros_like(ball_v), ball_v)
+        qpos[:, ix.ball_qpos] = ball_q
+        qvel[:, v : v + 6] = ball_v
+        self.sim.qpos.copy_(qpos)
+        self.sim.qvel.copy_(qvel)
+        self.sim.set_ball_radius(fire, radius)
+
+    def _reset(self, mask: torch.Tensor) -> None:
+        """Masked in-place reset: default stand, random heading, small joint noise, ball parked."""
+        env, n = self.cfg.env, self.num_envs
+        qpos = self.sim.default_qpos.expand(n, -1).clone()
+        if env.reset_yaw:
+            yaw = (2 * torch.rand(n, generator=self.gen, device=self.device) - 1) * torch.pi
+            qpos[:, 3:7] = yaw_quat(yaw)
+        noise = (2 * torch.rand(n, self.num_actions, generator=self.gen, device=self.device) - 1)
+        qpos[:, self._jq] += env.reset_joint_noise * noise
+        qvel = torch.zeros_like(self.sim.qvel)
+        self.sim.write_state(mask, qpos, qvel)
+        self.reset_qpos = torch.where(mask.unsqueeze(-1), qpos, self.reset_qpos)
+        self.home_xy = torch.where(mask.unsqueeze(-1), qpos[:, :2], self.home_xy)
+        for buf in (self.actions, self.last_actions):
+            buf.masked_fill_(mask.unsqueeze(-1), 0.0)
+        self.episode_length_buf.masked_fill_(mask, 0)
+        self.collapse_time.masked_fill_(mask, 0.0)
+        for s in self.episode_sums.values():
+            s.masked_fill_(mask, 0.0)
+        self.launcher.reset(mask)
+
+    # ------------------------------------------------------------------ rewards
+
+    def _reward_table(self):
+        """name → (weight, term(state) → (N,)). One entry per implemented row of SPEC §7."""
+        w = self.cfg.env.rewards
+        rc = self.cfg.env.rewards
+        env = self.cfg.env
+        return {
+            "distance_to_core": (w.distance_to_core, lambda s: R.distance_to_core(
+                s["ball_pos_w"], s["pelvis_pos_w"], s["base_lin_vel_w"][:, :2])),
+            "station_hold": (w.station_hold, lambda s: R.station_hold(
+                s["pelvis_pos_w"][:, :2], self.home_xy, rc.station_sigma)),
+            "stillness_when_safe": (w.stillness_when_safe, lambda s: R.stillness_when_safe(
+                s["throw"], s["base_lin_vel_w"][:, :2])),
+            "action_rate_when_safe": (w.action_rate_when_safe, lambda s: R.action_rate_when_safe(
+                s["throw"], self.actions, self.last_actions)),
+            "base_height": (w.base_height, lambda s: R.base_height(
+                s["pelvis_pos_w"][:, 2], env.base_height_target, rc.base_height_sigma)),
+            "angular_stability": (w.angular_stability, lambda s: R.angular_stability(s["base_ang_vel_b"])),
+            "fall": (w.fall, lambda s: s["fall"].float()),
+            "joint_acceleration": (w.joint_acceleration, lambda s: R.joint_acceleration(
+                self.sim.qacc[:, self._jv])),
+            "joint_limit": (w.joint_limit, lambda s: R.joint_limit_violation(
+                s["joint_pos"], self._soft_lo, self._soft_hi)),
+            "action_rate": (w.action_rate, lambda s: R.action_rate(self.actions, self.last_actions)),
+            "foot_slip": (w.foot_slip, lambda s: R.foot_slip(
+                self.sim.foot_contact.bool(), self._body_lin_vel_w(self._feet)[..., :2])),
+            "self_collision": (w.self_collision, lambda s: R.self_collision(self.sim.self_contacts)),
+            # Link-CBF, Joint-CBF and AMP style rows join this table with the barrier and AMP issues.
+        }
+
+    def _rewards(self, st: dict, throw: torch.Tensor, fall: torch.Tensor) -> torch.Tensor:
+        st = dict(st, throw=throw, fall=fall)
+        total = torch.zeros(self.num_envs, device=self.device)
+        for name, (weight, term) in self._reward_terms.items():
+            value = weight * term(st) * self.dt
+            self.episode_sums[name] += value
+            total += value
+        return total
+
+    def _log(self, hit, fall, fire, nan, done) -> dict[str, torch.Tensor]:
+        log = {
+            "dodge/hit_rate": hit.float().mean(),
+            "dodge/fall_rate": fall.float().mean(),
+            "dodge/throws": fire.float().sum(),
+            "dodge/ball_in_flight": self.launcher.in_flight.float().mean(),
+            "dodge/nan_resets": nan.float().sum(),
+        }
+        n_done = done.float().sum().clamp(min=1.0)
+        for name, s in self.episode_sums.items():
+            log[f"reward/{name}"] = (s * done).sum() / n_done
+        return log
+
+    # ------------------------------------------------------------------ observations
+
+    def _proprio_frame(self, st: dict) -> torch.Tensor:
+        return torch.cat([
+            st["base_ang_vel_b"], projected_gravity(st["quat"]), self.commands,
+            st["joint_pos"] - self.default_joint_pos, st["joint_vel"], self.actions,
+        ], dim=-1)
+
+    def _observations(self, reset: torch.Tensor) -> TensorDict:
+        st = self._state()
+        frame = self._proprio_frame(st)  # (N, 96)
+        rolled = torch.cat([self._history[:, 1:], frame.unsqueeze(1)], dim=1)
+        filled = frame.unsqueeze(1).expand_as(self._history)
+        self._history = torch.where(reset.view(-1, 1, 1), filled, rolled)
+        proprio = self._history.reshape(self.num_envs, -1)[:, self._history_perm.to(self.device)]
+        ball_rel_w = st["ball_pos_w"] - st["pelvis_pos_w"]
+        ball_pos_h = rotate_yaw_inverse(ball_rel_w, st["yaw"])
+        ball_vel_h = rotate_yaw_inverse(st["ball_vel_w"] - st["base_lin_vel_w"], st["yaw"])
+        actor = torch.cat([proprio, ball_pos_h, ball_vel_h], dim=-1)
+        critic = torch.cat([actor, self._privileged(st, ball_pos_h, ball_vel_h)], dim=-1)
+        return TensorDict({"actor": actor, "critic": critic}, batch_size=[self.num_envs], device=self.device)
+
+    def _privileged(self, st, ball_pos_h, ball_vel_h) -> torch.Tensor:
+        """Ground truth for the critic: ball, base velocity, and every link in the pelvis frame."""
+        quat = st["quat"]
+        rot = quat_to_matrix(quat)  # (N, 3, 3)
+        rot_t = rot.transpose(-1, -2).unsqueeze(1)
+        links = self._links
+        rel = self.sim.xpos[:, links] - st["pelvis_pos_w"].unsqueeze(1)
+        link_pos_b = (rot_t @ rel.unsqueeze(-1)).squeeze(-1)  # (N, L, 3)
+        link_rot_b = matrix_to_6d(rot_t @ quat_to_matrix(self.sim.xquat[:, links]))  # (N, L, 6)
+        lin = self._body_lin_vel_w(links) - st["base_lin_vel_w"].unsqueeze(1)
+        link_lin_b = (rot_t @ lin.unsqueeze(-1)).squeeze(-1)
+        link_ang_b = (rot_t @ self.sim.cvel[:, links, :3].unsqueeze(-1)).squeeze(-1)
+        n = self.num_envs
+        return torch.cat([
+            ball_pos_h, ball_vel_h, self.sim.ball_radius.unsqueeze(-1),
+            self.launcher.in_flight.float().unsqueeze(-1),
+            rotate_inverse(quat, st["base_lin_vel_w"]),
+            link_pos_b.reshape(n, -1), link_rot_b.reshape(n, -1),
+            link_lin_b.reshape(n, -1), link_ang_b.reshape(n, -1),
+        ], dim=-1)

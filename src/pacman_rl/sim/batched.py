@@ -1,0 +1,263 @@
+"""BatchedSim: N worlds of the dodgeball scene on MuJoCo-Warp, with zero-copy torch views.
+
+Owns the mjwarp ``Model``/``Data``, the control step (``substeps`` physics steps plus the contact
+read-outs the environment needs, captured as one CUDA graph on the GPU), masked in-place writes of
+state, and the per-world ball radius. It knows nothing of rewards, throws or policies.
+
+State read after ``step()``: ``qpos``/``qvel`` are the integrated state; body poses (``xpos``,
+``xquat``) and com velocities (``cvel``) are refreshed from that state at the end of the step
+(``refresh``), so every view describes the same instant. Contacts describe the last substep.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import torch
+import warp as wp
+
+from pacman_rl.sim.scene import SceneIndex, default_qpos
+
+wp.config.quiet = True
+
+GEOM_OTHER, GEOM_ROBOT, GEOM_LEFT_FOOT, GEOM_RIGHT_FOOT, GEOM_BALL, GEOM_FLOOR = range(6)
+
+
+@wp.kernel
+def _latch_ball_contacts(
+    nacon: wp.array(dtype=int),
+    contact_geom: wp.array(dtype=wp.vec2i),
+    contact_dist: wp.array(dtype=float),
+    contact_worldid: wp.array(dtype=int),
+    geom_kind: wp.array(dtype=int),
+    ball_hit: wp.array(dtype=int),
+    ball_floor: wp.array(dtype=int),
+):
+    """OR into per-world flags: the ball touches a robot geom / the floor in this substep."""
+    i = wp.tid()
+    if i >= nacon[0] or contact_dist[i] > 0.0:
+        return
+    g = contact_geom[i]
+    if g[0] < 0 or g[1] < 0:
+        return
+    k0 = geom_kind[g[0]]
+    k1 = geom_kind[g[1]]
+    other = k1
+    if k1 == GEOM_BALL:
+        other = k0
+    elif k0 != GEOM_BALL:
+        return
+    w = contact_worldid[i]
+    if other == GEOM_ROBOT or other == GEOM_LEFT_FOOT or other == GEOM_RIGHT_FOOT:
+        ball_hit[w] = 1
+    elif other == GEOM_FLOOR:
+        ball_floor[w] = 1
+
+
+@wp.kernel
+def _contact_summary(
+    opt_cone: int,
+    nacon: wp.array(dtype=int),
+    contact_geom: wp.array(dtype=wp.vec2i),
+    contact_dist: wp.array(dtype=float),
+    contact_worldid: wp.array(dtype=int),
+    contact_frame: wp.array(dtype=wp.mat33),
+    contact_friction: wp.array(dtype=mjw._src.types.vec5),
+    contact_dim: wp.array(dtype=int),
+    contact_efc_address: wp.array2d(dtype=int),
+    contact_adhesion: wp.array(dtype=float),
+    efc_force: wp.array2d(dtype=float),
+    njmax: int,
+    geom_kind: wp.array(dtype=int),
+    self_force_threshold: float,
+    foot_contact: wp.array2d(dtype=int),
+    self_contacts: wp.array(dtype=int),
+):
+    """Per world: which feet touch the floor, and how many self-contacts exceed the force limit."""
+    i = wp.tid()
+    if i >= nacon[0] or contact_dist[i] > 0.0:
+        return
+    g = contact_geom[i]
+    if g[0] < 0 or g[1] < 0:
+        return
+    k0 = geom_kind[g[0]]
+    k1 = geom_kind[g[1]]
+    w = contact_worldid[i]
+    if k0 == GEOM_FLOOR or k1 == GEOM_FLOOR:
+        other = k0 + k1 - GEOM_FLOOR
+        if other == GEOM_LEFT_FOOT:
+            foot_contact[w, 0] = 1
+        elif other == GEOM_RIGHT_FOOT:
+            foot_contact[w, 1] = 1
+        return
+    robot0 = k0 == GEOM_ROBOT or k0 == GEOM_LEFT_FOOT or k0 == GEOM_RIGHT_FOOT
+    robot1 = k1 == GEOM_ROBOT or k1 == GEOM_LEFT_FOOT or k1 == GEOM_RIGHT_FOOT
+    if robot0 and robot1:
+        f = mjw._src.support.contact_force_fn(
+            opt_cone, contact_frame, contact_friction, contact_dim, contact_efc_address,
+            contact_adhesion, efc_force, njmax, nacon, w, i, False)
+        if f[0] > self_force_threshold:
+            wp.atomic_add(self_contacts, w, 1)
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` → ``cuda`` when a CUDA device is usable by both torch and warp, else ``cpu``."""
+    if device not in ("auto", "cuda", "cpu"):
+        raise ValueError(f"device: expected auto|cuda|cpu, got {device!r}")
+    cuda_ok = torch.cuda.is_available() and wp.is_cuda_available()
+    if device == "auto":
+        return "cuda" if cuda_ok else "cpu"
+    if device == "cuda" and not cuda_ok:
+        raise RuntimeError("device=cuda asked for, but no CUDA device is visible to torch and warp "
+                           "(use --set device=cpu)")
+    return device
+
+
+class BatchedSim:
+    """N worlds of one ``MjModel`` on MuJoCo-Warp.
+
+    Args:
+        model: the compiled scene (``scene.build_model``).
+        num_worlds: N.
+        device: ``auto``, ``cuda`` or ``cpu``.
+        substeps: physics steps per ``step()``.
+        nconmax, njmax: contacts / constraint rows allocated per world.
+        self_force_threshold: a self-contact counts in ``self_contacts`` above this normal force (N).
+    """
+
+    def __init__(self, model: mujoco.MjModel, num_worlds: int, device: str = "auto", substeps: int = 4,
+                 nconmax: int = 48, njmax: int = 192, self_force_threshold: float = 10.0):
+        self.mj_model = model
+        self.num_worlds = num_worlds
+        self.substeps = substeps
+        self.index = SceneIndex.from_model(model)
+        self.device = resolve_device(device)
+        self.wp_device = wp.get_device("cuda:0" if self.device == "cuda" else "cpu")
+        self.torch_device = torch.device("cuda:0" if self.device == "cuda" else "cpu")
+        self.control_dt = model.opt.timestep * substeps
+        self._self_force_threshold = float(self_force_threshold)
+
+        mjd = mujoco.MjData(model)
+        mjd.qpos[:] = default_qpos(model, self.index)
+        mujoco.mj_forward(model, mjd)
+        with wp.ScopedDevice(self.wp_device):
+            self.model = mjw.put_model(model, batch_sizes={"geom_size": num_worlds, "body_inertia": num_worlds})
+            # SPEC §1 fixes 20 line-search iterations; hitting that cap is expected, not an overflow.
+            self.model.opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS)
+            self.data = mjw.put_data(model, mjd, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
+            kind = np.full(model.ngeom, GEOM_OTHER, dtype=np.int32)
+            kind[self.index.robot_geoms] = GEOM_ROBOT
+            kind[self.index.foot_geoms[0]] = GEOM_LEFT_FOOT
+            kind[self.index.foot_geoms[1]] = GEOM_RIGHT_FOOT
+            kind[self.index.ball_geom] = GEOM_BALL
+            kind[self.index.floor_geom] = GEOM_FLOOR
+            self._geom_kind = wp.array(kind, dtype=int)
+            self._ball_hit = wp.zeros(num_worlds, dtype=int)
+            self._ball_floor = wp.zeros(num_worlds, dtype=int)
+            self._foot_contact = wp.zeros((num_worlds, 2), dtype=int)
+            self._self_contacts = wp.zeros(num_worlds, dtype=int)
+
+        d = self.data
+        t = wp.to_torch
+        # (N, nq) (N, nv) (N, nu): state and controls
+        self.qpos, self.qvel, self.ctrl, self.qacc = t(d.qpos), t(d.qvel), t(d.ctrl), t(d.qacc)
+        # (N, nbody, 3) (N, nbody, 4 wxyz) (N, nbody, 6 ang:lin about subtree com of the root)
+        self.xpos, self.xquat, self.cvel = t(d.xpos), t(d.xquat), t(d.cvel)
+        self.subtree_com = t(d.subtree_com)
+        self.cam_xpos, self.cam_xmat = t(d.cam_xpos), t(d.cam_xmat)
+        self.actuator_force = t(d.actuator_force)
+        self.geom_size = t(self.model.geom_size)  # (N, ngeom, 3)
+        self.body_inertia = t(self.model.body_inertia)  # (N, nbody, 3)
+        # (N,) bool contact read-outs of the last step
+        self.ball_hit = t(self._ball_hit)
+        """The ball touched a robot collision geom in any substep of the last step."""
+        self.ball_floor = t(self._ball_floor)
+        """The ball touched the floor in any substep of the last step."""
+        self.foot_contact = t(self._foot_contact)
+        """(N, 2) left/right foot touching the floor at the last substep."""
+        self.self_contacts = t(self._self_contacts)
+        """(N,) robot self-contacts above the force threshold at the last substep."""
+
+        self._default_qpos = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.torch_device)
+        self._graph_step = None
+        self._graph_refresh = None
+
+    # ------------------------------------------------------------------ stepping
+
+    def _physics(self) -> None:
+        d, m = self.data, self.model
+        self._ball_hit.zero_()
+        self._ball_floor.zero_()
+        for _ in range(self.substeps):
+            mjw.step(m, d)
+            wp.launch(_latch_ball_contacts, dim=d.naconmax,
+                      inputs=[d.nacon, d.contact.geom, d.contact.dist, d.contact.worldid, self._geom_kind,
+                              self._ball_hit, self._ball_floor])
+        self._foot_contact.zero_()
+        self._self_contacts.zero_()
+        wp.launch(_contact_summary, dim=d.naconmax,
+                  inputs=[m.opt.cone, d.nacon, d.contact.geom, d.contact.dist, d.contact.worldid,
+                          d.contact.frame, d.contact.friction, d.contact.dim, d.contact.efc_address,
+                          d.contact.adhesion, d.efc.force, d.njmax, self._geom_kind,
+                          self._self_force_threshold, self._foot_contact, self._self_contacts])
+        self._refresh()
+
+    def _refresh(self) -> None:
+        mjw.kinematics(self.model, self.data)
+        mjw.com_pos(self.model, self.data)
+        mjw.com_vel(self.model, self.data)
+
+    def _run(self, fn, attr: str) -> None:
+        with wp.ScopedDevice(self.wp_device):
+            if self.device != "cuda":
+                fn()
+                return
+            graph = getattr(self, attr)
+            if graph is None:
+                fn()  # warm-up: compiles and loads every kernel before capture
+                with wp.ScopedCapture() as capture:
+                    fn()
+                graph = capture.graph
+                setattr(self, attr, graph)
+            wp.capture_launch(graph)
+
+    def step(self, q_target: torch.Tensor | None = None) -> None:
+        """One control step: write the (N, nu) position targets, run ``substeps`` physics steps."""
+        if q_target is not None:
+            self.ctrl.copy_(q_target)
+        self._run(self._physics, "_graph_step")
+
+    def forward(self) -> None:
+        """Recompute poses and velocities after state was written (e.g. after a reset)."""
+        self._run(self._refresh, "_graph_refresh")
+
+    # ------------------------------------------------------------------ masked writes
+
+    @property
+    def default_qpos(self) -> torch.Tensor:
+        """(nq,) the default stand with the ball parked."""
+        return self._default_qpos
+
+    def write_state(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> None:
+        """Overwrite qpos/qvel of the worlds where ``mask`` (N,) is true; no host sync."""
+        m = mask.view(-1, 1)
+        self.qpos.copy_(torch.where(m, qpos, self.qpos))
+        self.qvel.copy_(torch.where(m, qvel, self.qvel))
+
+    def set_ball_radius(self, mask: torch.Tensor, radius: torch.Tensor) -> None:
+        """Per-world ball radius (N,) where ``mask``; mass stays fixed, inertia follows (solid sphere).
+
+        The compiled radius is the largest allowed, so the broadphase bounds stay valid.
+        """
+        g, b = self.index.ball_geom, self.index.ball_body
+        size = self.geom_size[:, g, 0]
+        size.copy_(torch.where(mask, radius, size))
+        mass = float(self.mj_model.body_mass[b])
+        inertia = (0.4 * mass * self.geom_size[:, g, 0] ** 2).unsqueeze(-1).expand(-1, 3)
+        self.body_inertia[:, b].copy_(inertia)
+
+    @property
+    def ball_radius(self) -> torch.Tensor:
+        """(N,) current ball radius per world."""
+        return self.geom_size[:, self.index.ball_geom, 0]
