@@ -20,7 +20,7 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from pacman_rl.config import Config
+from pacman_rl.config import Config, EnvCfg
 from pacman_rl.envs import rewards as R
 from pacman_rl.envs.launcher import Launcher
 from pacman_rl.robot import g1
@@ -68,6 +68,18 @@ def actor_layout(history: int, perception: str = "state") -> dict[str, Slot]:
         raise NotImplementedError(f"env.perception={perception!r}: perception mode not built yet "
                                   "(only 'state' exists so far)")
     return layout
+
+
+def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: torch.Tensor, dt: float,
+               cfg: EnvCfg) -> tuple[torch.Tensor, torch.Tensor]:
+    """SPEC §4 fall: tilt beyond ``fall_tilt``, pelvis below ``fall_height``, or below
+    ``collapse_height`` for longer than ``collapse_time``. Returns (fall (N,), new collapse timer (N,))."""
+    low = pelvis_z < cfg.collapse_height
+    collapse_time = torch.where(low, collapse_time + dt, torch.zeros_like(collapse_time))
+    tilted = -gravity_b[:, 2] < math.cos(math.radians(cfg.fall_tilt))
+    # compare in control steps so that 0.3 s is 15 steps exactly, not a float rounding of it
+    sustained = torch.round(collapse_time / dt) > round(cfg.collapse_time / dt)
+    return tilted | (pelvis_z < cfg.fall_height) | sustained, collapse_time
 
 
 class DodgeEnv(VecEnv):
@@ -123,6 +135,12 @@ class DodgeEnv(VecEnv):
         self._reward_terms = self._reward_table()
         self.episode_sums = {name: torch.zeros(n, **f32) for name in self._reward_terms}
 
+        self.last_hit = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) the ball hit the robot during the last step (before auto-reset)."""
+        self.last_fall = torch.zeros_like(self.last_hit)
+        """(N,) the robot fell during the last step (before auto-reset)."""
+        self.last_flight_end = torch.zeros_like(self.last_hit)
+        """(N,) a throw's flight ended without a hit during the last step."""
         self._reset(torch.ones(n, dtype=torch.bool, device=dev))
         self.sim.forward()
         self._obs = self._observations(torch.ones(n, dtype=torch.bool, device=dev))
@@ -195,18 +213,14 @@ class DodgeEnv(VecEnv):
             st["base_lin_vel_w"][:, :2], self.physics_dt)
 
         # terminations
-        env = self.cfg.env
-        gravity_b = projected_gravity(st["quat"])
-        z = st["pelvis_pos_w"][:, 2]
-        low = z < env.collapse_height
-        self.collapse_time = torch.where(low, self.collapse_time + self.dt, torch.zeros_like(self.collapse_time))
-        tilted = -gravity_b[:, 2] < math.cos(math.radians(env.fall_tilt))
-        fall = tilted | (z < env.fall_height) | (self.collapse_time > env.collapse_time)
+        fall, self.collapse_time = fall_state(st["pelvis_pos_w"][:, 2], projected_gravity(st["quat"]),
+                                              self.collapse_time, self.dt, self.cfg.env)
         nan = ~(torch.isfinite(sim.qpos).all(-1) & torch.isfinite(sim.qvel).all(-1))
         terminated = (hit | fall) & ~nan
         time_out = (self.episode_length_buf >= self.max_episode_length) | nan
 
         reward = self._rewards(st, in_flight, fall)
+        self.last_hit, self.last_fall, self.last_flight_end = hit, fall & ~nan, self.launcher.ended.clone()
 
         # ball writes: launches and parked balls (flight ended), then auto-reset
         done = terminated | time_out

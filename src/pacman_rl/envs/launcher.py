@@ -253,7 +253,7 @@ class Launcher:
 
         waiting = ~self.in_flight & ~self.standing
         self.timer = torch.where(waiting & ~end, self.timer - self.dt, self.timer)
-        fire = waiting & ~end & (self.timer <= 0.0)
+        fire = waiting & ~end & (self.timer < 0.5 * self.dt)  # the control step nearest the delay
         throws = self._next_throws()
         lead = base_vel_xy if (self.cfg.velocity_lead and self._schedule is None) else None
         pos_w, vel_w, aim_w = launch_state(throws, base_xy, yaw, lead, physics_dt)

@@ -19,7 +19,7 @@ import warp as wp
 
 from pacman_rl.sim.scene import SceneIndex, default_qpos
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
 
 GEOM_OTHER, GEOM_ROBOT, GEOM_LEFT_FOOT, GEOM_RIGHT_FOOT, GEOM_BALL, GEOM_FLOOR = range(6)
 
@@ -143,8 +143,8 @@ class BatchedSim:
         mujoco.mj_forward(model, mjd)
         with wp.ScopedDevice(self.wp_device):
             self.model = mjw.put_model(model, batch_sizes={"geom_size": num_worlds, "body_inertia": num_worlds})
-            # SPEC §1 fixes 20 line-search iterations; hitting that cap is expected, not an overflow.
-            self.model.opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS)
+            # SPEC §1 fixes 10 solver and 20 line-search iterations: reaching them is not an overflow.
+            self.model.opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS | mjw.OverflowType.ITERATIONS)
             self.data = mjw.put_data(model, mjd, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
             kind = np.full(model.ngeom, GEOM_OTHER, dtype=np.int32)
             kind[self.index.robot_geoms] = GEOM_ROBOT

@@ -1,0 +1,126 @@
+"""Simulator throughput: raw MuJoCo-Warp physics vs DodgeEnv control steps, in one run.
+
+    python scripts/bench_sim.py --device cpu --worlds 4 64
+    python scripts/bench_sim.py --device cuda --worlds 1024 4096 8192
+
+Baseline: ``mujoco_warp.step`` of the very same scene and world count, ``substeps`` steps per
+launch (one CUDA graph on the GPU), no Python work between launches. Then ``DodgeEnv.step`` with
+random actions (throws, rewards, resets and observations included). Printed: physics steps/s of
+both (a control step is ``substeps`` physics steps), control steps/s of the env, and the ratio
+env / raw. Results also go to ``--out`` as JSON when given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+import mujoco_warp as mjw  # noqa: E402
+
+from pacman_rl.config import load_config  # noqa: E402
+from pacman_rl.envs.dodge import DodgeEnv  # noqa: E402
+
+
+def _sync(device: str) -> None:
+    if device == "cuda":
+        torch.cuda.synchronize()
+        wp.synchronize()
+
+
+def device_name(device: str) -> str:
+    if device == "cuda":
+        return torch.cuda.get_device_name(0)
+    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+
+
+def bench_raw(env: DodgeEnv, seconds: float) -> float:
+    """Physics steps/s of bare ``mjw.step`` on the env's own Model/Data (all worlds)."""
+    sim = env.sim
+    m, d = sim.model, sim.data
+
+    def physics():
+        for _ in range(sim.substeps):
+            mjw.step(m, d)
+
+    with wp.ScopedDevice(sim.wp_device):
+        physics()
+        launch = physics
+        if sim.device == "cuda":
+            with wp.ScopedCapture() as cap:
+                physics()
+            launch = lambda: wp.capture_launch(cap.graph)  # noqa: E731
+        launch()
+        _sync(sim.device)
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            launch()
+            n += 1
+            if sim.device == "cuda" and n % 20 == 0:
+                _sync(sim.device)
+        _sync(sim.device)
+        dt = time.perf_counter() - t0
+    return n * sim.substeps * sim.num_worlds / dt
+
+
+def bench_env(env: DodgeEnv, seconds: float) -> float:
+    """Control steps/s (all worlds) of ``DodgeEnv.step`` with random actions."""
+    actions = 0.3 * torch.randn(env.num_envs, env.num_actions, device=env.device)
+    for _ in range(3):
+        env.step(actions)
+    _sync(env.sim.device)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        env.step(actions)
+        n += 1
+        if env.sim.device == "cuda" and n % 20 == 0:
+            _sync(env.sim.device)
+    _sync(env.sim.device)
+    return n * env.num_envs / (time.perf_counter() - t0)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
+    ap.add_argument("--worlds", type=int, nargs="+", default=[4, 64])
+    ap.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
+    ap.add_argument("--config", default="base.yaml")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--out", type=Path, default=None, help="write results as JSON here")
+    args = ap.parse_args(argv)
+
+    rows = []
+    for n in args.worlds:
+        cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}", *args.set])
+        env = DodgeEnv(cfg)
+        raw = bench_raw(env, args.seconds)
+        ctrl = bench_env(env, args.seconds)
+        rows.append(dict(worlds=n, raw_physics_steps_s=raw, env_control_steps_s=ctrl,
+                         env_physics_steps_s=ctrl * env.sim.substeps, ratio=ctrl * env.sim.substeps / raw))
+        name = device_name(env.sim.device)
+        print(f"[{n} worlds] raw {raw:,.0f} physics steps/s, env {ctrl:,.0f} control steps/s", flush=True)
+        del env
+        if args.device != "cpu" and torch.cuda.is_available():
+            torch.cuda.empty_cache()
+
+    print(f"\nDevice: {name}; {cfg.sim.substeps} physics substeps per control step; mujoco_warp {mjw.__version__}")
+    print("| worlds | raw mjwarp physics steps/s | DodgeEnv control steps/s | DodgeEnv physics-equiv steps/s | env / raw |")
+    print("|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['worlds']} | {r['raw_physics_steps_s']:,.0f} | {r['env_control_steps_s']:,.0f} | "
+              f"{r['env_physics_steps_s']:,.0f} | {r['ratio']:.2f} |")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"device": name, "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""Console entry points: ``pacman-train``, ``pacman-eval``, ``pacman-play``.
+
+Each parses its flags, turns expected failures (bad config, missing file, shape mismatch) into
+one line on stderr with exit code 2, and hands the work to the module that owns it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pacman_rl.config import ConfigError
+
+
+def _fail(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _run(fn, args) -> None:
+    from pacman_rl.sim.scene import AssetError
+
+    try:
+        fn(args)
+    except (ConfigError, AssetError, FileNotFoundError, NotImplementedError, ValueError) as err:
+        _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
+
+
+def _not_built(issue: str, validate_config: bool = False):
+    def fn(args) -> None:
+        if validate_config:  # bad configs fail now, before anything else runs
+            from pacman_rl.config import load_config
+
+            load_config(args.config, args.set)
+        raise NotImplementedError(f"not built yet: this command lands with the {issue} issue")
+
+    return fn
+
+
+def train_main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO + AMP.")
+    ap.add_argument("--config", required=True, help="YAML path, or a bare name in the project's configs/")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields")
+    ap.add_argument("--run-dir", default=None, help="where checkpoints, logs and exports go")
+    ap.add_argument("--resume", default=None, help="checkpoint to resume from")
+    _run(_not_built("training", validate_config=True), ap.parse_args(argv))
+
+
+def eval_main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="pacman-eval", description="Controlled dodge benchmark (seeded throws).")
+    ap.add_argument("--policy", default="statue", help="statue | zero | PATH/policy.pt")
+    ap.add_argument("--grid", default=None, help="runs directory: evaluate every cell of the grid")
+    ap.add_argument("--regime", default="reset", choices=["reset", "deployment"])
+    ap.add_argument("--throws", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
+    ap.add_argument("--num-envs", type=int, default=None)
+    ap.add_argument("--out", default=None)
+    _run(_not_built("benchmark"), ap.parse_args(argv))
+
+
+def play_main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="pacman-play", description="50 Hz deploy loop on a CPU MuJoCo robot or a G1.")
+    ap.add_argument("--policy", required=True, help="export directory (policy.pt + policy.json)")
+    ap.add_argument("--walk-policy", default=None)
+    ap.add_argument("--backend", default="mujoco", choices=["mujoco", "unitree"])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    _run(_not_built("deploy"), ap.parse_args(argv))
