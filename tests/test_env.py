@@ -37,8 +37,11 @@ def test_actor_layout_offsets():
     assert offset == 384
     expect["ball_pos_h"], expect["ball_vel_h"] = (384, 387), (387, 390)
     assert {k: (s.start, s.stop) for k, s in layout.items()} == expect
-    with pytest.raises(NotImplementedError, match="perception mode not built yet"):
-        actor_layout(4, "fixed_camera")
+    cam = actor_layout(4, "fixed_camera")
+    assert (cam["depth"].start, cam["depth"].stop) == (384, 960)
+    gimbal = actor_layout(4, "gimbal")
+    assert (gimbal["gimbal_angle"].start, gimbal["gimbal_angle"].stop) == (384, 388)
+    assert (gimbal["depth"].start, gimbal["depth"].stop) == (388, 964)
 
 
 def _qpos_set(addr, delta):

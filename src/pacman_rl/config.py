@@ -100,6 +100,34 @@ class ThrowCfg:
 
 
 @dataclass
+class PerceptionCfg:
+    """The masked depth camera (SPEC §2, §5). Depths in m."""
+
+    supersample: int = 1
+    """Rays per pooled pixel along each axis: 1 renders 16 × 9 directly (the paper's simulator);
+    k renders 16k × 9k and pools k × k blocks with a low percentile (a real camera's pooled frame)."""
+    pool_percentile: float = 0.1
+    """Pooling keeps this quantile of each block (near side), so a ball covering ≥ 10 % of a block
+    survives while a single stray pixel of 16 does not."""
+    near: float = 0.1
+    """Depth clip near plane, m (normalised 0)."""
+    far: float = 5.0
+    """Depth clip far plane, m (normalised 1, also the value of every non-ball pixel)."""
+    frame_offsets: tuple[int, ...] = (0, 3, 8, 18)
+    """Stacked frames, control steps ago, newest first."""
+    randomize: bool = True
+    """Apply the four sim-to-real randomisations below (training); evaluation turns this off."""
+    ball_dropout: float = 0.05
+    """Probability per frame that the whole ball is missing (a lost track)."""
+    pixel_dropout: float = 0.1
+    """Probability per ball pixel that it reads empty (ragged masks)."""
+    depth_jitter: float = 0.02
+    """Standard deviation of Gaussian depth noise on ball pixels, m."""
+    edge_flicker: float = 0.05
+    """Probability per pixel bordering the ball that it flips to the ball's depth."""
+
+
+@dataclass
 class RewardCfg:
     """Reward weights (SPEC §7). Each term is multiplied by its weight and by the control step."""
 
@@ -158,6 +186,7 @@ class EnvCfg:
     collapse_time: float = 0.3
     """Fall: sustained-collapse duration, s."""
     throws: ThrowCfg = field(default_factory=ThrowCfg)
+    camera: PerceptionCfg = field(default_factory=PerceptionCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
 
 
@@ -236,6 +265,9 @@ def _type_name(tp: Any) -> str:
     if typing.get_origin(tp) is Literal:
         return "one of " + "|".join(map(str, typing.get_args(tp)))
     if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {args[0].__name__}"
         return "a pair [low, high]"
     return getattr(tp, "__name__", str(tp))
 
@@ -248,9 +280,14 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
             raise bad
         return value
     if origin is tuple:
-        if not isinstance(value, (list, tuple)) or len(value) != 2:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
             raise bad
-        return tuple(_coerce(v, float, key, source) for v in value)
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[T, ...]
+            return tuple(_coerce(v, args[0], key, source) for v in value)
+        if len(value) != len(args):
+            raise bad
+        return tuple(_coerce(v, a, key, source) for v, a in zip(value, args))
     if tp is bool:
         if not isinstance(value, bool):
             raise bad
@@ -305,6 +342,11 @@ def _check_ranges(cfg: Config, source: str) -> None:
         "sim.timestep": cfg.sim.timestep > 0,
         "env.throws.standing_fraction": 0.0 <= cfg.env.throws.standing_fraction <= 1.0,
         "env.throws.up_fraction": 0.0 <= cfg.env.throws.up_fraction <= 1.0,
+        "env.camera.supersample": cfg.env.camera.supersample >= 1,
+        "env.camera.pool_percentile": 0.0 <= cfg.env.camera.pool_percentile <= 1.0,
+        "env.camera.far": cfg.env.camera.far > cfg.env.camera.near > 0.0,
+        "env.camera.frame_offsets": len(cfg.env.camera.frame_offsets) >= 1
+        and all(o >= 0 for o in cfg.env.camera.frame_offsets),
     }
     for key, ok in checks.items():
         if not ok:

@@ -23,6 +23,7 @@ from tensordict import TensorDict
 from pacman_rl.config import Config, EnvCfg
 from pacman_rl.envs import rewards as R
 from pacman_rl.envs.launcher import Launcher
+from pacman_rl.envs.perception import FRAME_SIZE, Perception
 from pacman_rl.robot import g1
 from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_to_matrix, rotate_inverse,
                                  rotate_yaw_inverse, yaw_of, yaw_quat)
@@ -38,7 +39,14 @@ PROPRIO_TERMS: tuple[tuple[str, int], ...] = (
     ("last_action", g1.NUM_JOINTS),
 )
 """Proprioceptive terms of one frame, in observation order (96 values)."""
+GIMBAL_TERM = ("gimbal_angle", 1)
+"""Appended to the proprioceptive frame in gimbal mode."""
 ORACLE_TERMS: tuple[tuple[str, int], ...] = (("ball_pos_h", 3), ("ball_vel_h", 3))
+
+
+def proprio_terms(perception: str) -> tuple[tuple[str, int], ...]:
+    """The proprioceptive terms of one frame for a perception mode."""
+    return PROPRIO_TERMS + ((GIMBAL_TERM,) if perception == "gimbal" else ())
 
 
 @dataclass(frozen=True)
@@ -54,19 +62,22 @@ class Slot:
         return self.start + self.frames * self.dim
 
 
-def actor_layout(history: int, perception: str = "state") -> dict[str, Slot]:
-    """Offsets of every actor term: history terms term-major (oldest → newest), then perception."""
+def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[int, ...] = (0, 3, 8, 18)
+                 ) -> dict[str, Slot]:
+    """Offsets of every actor term: history terms term-major (oldest → newest), then perception
+    (the oracle's ball state, or ``depth``: one 9 × 16 row-major frame per offset, newest first)."""
     layout, offset = {}, 0
-    for name, dim in PROPRIO_TERMS:
+    for name, dim in proprio_terms(perception):
         layout[name] = Slot(offset, history, dim)
         offset += history * dim
     if perception == "state":
         for name, dim in ORACLE_TERMS:
             layout[name] = Slot(offset, 1, dim)
             offset += dim
+    elif perception in ("fixed_camera", "gimbal"):
+        layout["depth"] = Slot(offset, len(frame_offsets), FRAME_SIZE)
     else:
-        raise NotImplementedError(f"env.perception={perception!r}: perception mode not built yet "
-                                  "(only 'state' exists so far)")
+        raise ValueError(f"env.perception: unknown mode {perception!r}")
     return layout
 
 
@@ -91,7 +102,7 @@ class DodgeEnv(VecEnv):
             raise NotImplementedError(f"env.barrier={env.barrier!r}: barrier modes are not built yet "
                                       "(only 'none' exists so far)")
         self.cfg = cfg
-        self.layout = actor_layout(env.history, env.perception)
+        self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
         self.sim = BatchedSim(build_model(cfg.sim, gimbal=env.perception == "gimbal"), env.num_envs,
                               cfg.device, cfg.sim.substeps, cfg.sim.nconmax, cfg.sim.njmax,
                               cfg.env.rewards.self_collision_force)
@@ -107,6 +118,7 @@ class DodgeEnv(VecEnv):
             raise ValueError(f"env.throws.radius: upper bound {env.throws.radius[1]} exceeds the "
                              f"scene's compiled ball radius {self.sim.ball_radius[0].item():.3f} m")
         self.launcher = Launcher(env.throws, self.num_envs, self.device, self.gen, self.dt)
+        self.perception = Perception(env, cfg.sim, self.sim, self.gen)
 
         dev, n, ix = self.device, self.num_envs, self.sim.index
         f32 = dict(device=dev, dtype=torch.float32)
@@ -129,9 +141,10 @@ class DodgeEnv(VecEnv):
         self.home_xy = torch.zeros(n, 2, **f32)
         self.collapse_time = torch.zeros(n, **f32)
         self.reset_qpos = self.sim.default_qpos.expand(n, -1).clone()
-        nframe = sum(d for _, d in PROPRIO_TERMS)
+        self._proprio_terms = proprio_terms(env.perception)
+        nframe = sum(d for _, d in self._proprio_terms)
         self._history = torch.zeros(n, env.history, nframe, **f32)
-        self._history_perm = self._term_major_permutation(env.history)
+        self._history_perm = self._term_major_permutation(self._proprio_terms, env.history).to(dev)
         self._reward_terms = self._reward_table()
         self.episode_sums = {name: torch.zeros(n, **f32) for name in self._reward_terms}
 
@@ -141,18 +154,20 @@ class DodgeEnv(VecEnv):
         """(N,) the robot fell during the last step (before auto-reset)."""
         self.last_flight_end = torch.zeros_like(self.last_hit)
         """(N,) a throw's flight ended without a hit during the last step."""
-        self._reset(torch.ones(n, dtype=torch.bool, device=dev))
+        everyone = torch.ones(n, dtype=torch.bool, device=dev)
+        self._reset(everyone)
         self.sim.forward()
-        self._obs = self._observations(torch.ones(n, dtype=torch.bool, device=dev))
+        self.perception.update(everyone, self.launcher.in_flight)
+        self._obs = self._observations(everyone)
 
     # ------------------------------------------------------------------ layout
 
     @staticmethod
-    def _term_major_permutation(history: int) -> torch.Tensor:
-        """Index map from the (frames × 96) history, frame-major, to term-major order."""
-        nframe = sum(d for _, d in PROPRIO_TERMS)
+    def _term_major_permutation(terms, history: int) -> torch.Tensor:
+        """Index map from the (frames × frame size) history, frame-major, to term-major order."""
+        nframe = sum(d for _, d in terms)
         perm, offset = [], 0
-        for _, dim in PROPRIO_TERMS:
+        for _, dim in terms:
             for f in range(history):
                 perm.extend(f * nframe + offset + k for k in range(dim))
             offset += dim
@@ -202,6 +217,7 @@ class DodgeEnv(VecEnv):
             self._hold_reset_pose()
         ctrl = sim.ctrl.clone()
         ctrl[:, : self.num_actions] = q_target
+        self.perception.aim(sim.qpos[:, ix.ball_qpos][:, :3], self.launcher.in_flight, ctrl)
         sim.step(ctrl)
         self.episode_length_buf += 1
 
@@ -228,6 +244,7 @@ class DodgeEnv(VecEnv):
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done)}
         self._reset(done)
         sim.forward()
+        self.perception.update(done, self.launcher.in_flight)
         self._obs = self._observations(done)
         return self._obs, reward, done, extras
 
@@ -334,10 +351,11 @@ class DodgeEnv(VecEnv):
     # ------------------------------------------------------------------ observations
 
     def _proprio_frame(self, st: dict) -> torch.Tensor:
-        return torch.cat([
-            st["base_ang_vel_b"], projected_gravity(st["quat"]), self.commands,
-            st["joint_pos"] - self.default_joint_pos, st["joint_vel"], self.actions,
-        ], dim=-1)
+        terms = [st["base_ang_vel_b"], projected_gravity(st["quat"]), self.commands,
+                 st["joint_pos"] - self.default_joint_pos, st["joint_vel"], self.actions]
+        if self.perception.mode == "gimbal":
+            terms.append(self.perception.gimbal_angle())
+        return torch.cat(terms, dim=-1)
 
     def _observations(self, reset: torch.Tensor) -> TensorDict:
         st = self._state()
@@ -345,11 +363,11 @@ class DodgeEnv(VecEnv):
         rolled = torch.cat([self._history[:, 1:], frame.unsqueeze(1)], dim=1)
         filled = frame.unsqueeze(1).expand_as(self._history)
         self._history = torch.where(reset.view(-1, 1, 1), filled, rolled)
-        proprio = self._history.reshape(self.num_envs, -1)[:, self._history_perm.to(self.device)]
+        proprio = self._history.reshape(self.num_envs, -1)[:, self._history_perm]
         ball_rel_w = st["ball_pos_w"] - st["pelvis_pos_w"]
         ball_pos_h = rotate_yaw_inverse(ball_rel_w, st["yaw"])
         ball_vel_h = rotate_yaw_inverse(st["ball_vel_w"] - st["base_lin_vel_w"], st["yaw"])
-        actor = torch.cat([proprio, ball_pos_h, ball_vel_h], dim=-1)
+        actor = torch.cat([proprio, self.perception.observation(ball_pos_h, ball_vel_h)], dim=-1)
         critic = torch.cat([actor, self._privileged(st, ball_pos_h, ball_vel_h)], dim=-1)
         return TensorDict({"actor": actor, "critic": critic}, batch_size=[self.num_envs], device=self.device)
 
@@ -368,7 +386,7 @@ class DodgeEnv(VecEnv):
         n = self.num_envs
         return torch.cat([
             ball_pos_h, ball_vel_h, self.sim.ball_radius.unsqueeze(-1),
-            self.launcher.in_flight.float().unsqueeze(-1),
+            self.perception.visible.float().unsqueeze(-1),
             rotate_inverse(quat, st["base_lin_vel_w"]),
             link_pos_b.reshape(n, -1), link_rot_b.reshape(n, -1),
             link_lin_b.reshape(n, -1), link_ang_b.reshape(n, -1),

@@ -180,8 +180,7 @@ class BatchedSim:
         """(N,) robot self-contacts above the force threshold at the last substep."""
 
         self._default_qpos = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.torch_device)
-        self._graph_step = None
-        self._graph_refresh = None
+        self._graphs: dict[str, object] = {}
 
     # ------------------------------------------------------------------ stepping
 
@@ -208,29 +207,30 @@ class BatchedSim:
         mjw.com_pos(self.model, self.data)
         mjw.com_vel(self.model, self.data)
 
-    def _run(self, fn, attr: str) -> None:
+    def run_graph(self, key: str, fn) -> None:
+        """Run ``fn`` (warp launches only) on the sim's device; on CUDA capture it once as graph
+        ``key`` (after one warm-up call that compiles and loads every kernel) and replay it."""
         with wp.ScopedDevice(self.wp_device):
             if self.device != "cuda":
                 fn()
                 return
-            graph = getattr(self, attr)
+            graph = self._graphs.get(key)
             if graph is None:
-                fn()  # warm-up: compiles and loads every kernel before capture
+                fn()
                 with wp.ScopedCapture() as capture:
                     fn()
-                graph = capture.graph
-                setattr(self, attr, graph)
+                graph = self._graphs[key] = capture.graph
             wp.capture_launch(graph)
 
     def step(self, q_target: torch.Tensor | None = None) -> None:
         """One control step: write the (N, nu) position targets, run ``substeps`` physics steps."""
         if q_target is not None:
             self.ctrl.copy_(q_target)
-        self._run(self._physics, "_graph_step")
+        self.run_graph("step", self._physics)
 
     def forward(self) -> None:
         """Recompute poses and velocities after state was written (e.g. after a reset)."""
-        self._run(self._refresh, "_graph_refresh")
+        self.run_graph("refresh", self._refresh)
 
     # ------------------------------------------------------------------ masked writes
 

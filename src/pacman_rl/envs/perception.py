@@ -1,0 +1,232 @@
+"""Perception: what the actor sees of the ball — the state oracle, or the masked 16 × 9 depth camera.
+
+Owns the MuJoCo-Warp render context of the head camera, the ball mask (segmentation decides which
+pixels are ball; everything else reads the far plane), low-percentile pooling of supersampled
+frames, the sim-to-real randomisations, normalisation, the per-world frame ring buffer and the
+oracle-aimed gimbal. It reads simulator state and writes only the gimbal's servo target; it knows
+nothing of rewards or policies. The pure functions (``pool_low_percentile``, ``randomize_depth``,
+``normalize_depth``) are shared with the deploy-side perception node so both build the same frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import mujoco_warp as mjw
+import torch
+import torch.nn.functional as F
+import warp as wp
+
+from pacman_rl.config import EnvCfg, PerceptionCfg, SimCfg
+from pacman_rl.robot import g1
+from pacman_rl.rotations import quat_to_matrix
+from pacman_rl.sim.batched import BatchedSim
+from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, ROBOT_COLLISION_GROUP
+
+FRAME_W, FRAME_H = 16, 9
+FRAME_SIZE = FRAME_W * FRAME_H
+
+
+@wp.kernel
+def _mask_ball_depth(
+    depth_data: wp.array2d(dtype=float),
+    seg_data: wp.array2d(dtype=wp.vec2i),
+    offset: int,
+    ball_geom: int,
+    far: float,
+    out: wp.array2d(dtype=float),
+):
+    """Keep the planar depth of rays whose first hit is the ball geom; the far plane elsewhere."""
+    w, p = wp.tid()
+    s = seg_data[w, offset + p]
+    d = depth_data[w, offset + p]
+    if s[0] == ball_geom and s[1] == int(mujoco.mjtObj.mjOBJ_GEOM.value) and d > 0.0:
+        out[w, p] = d
+    else:
+        out[w, p] = far
+
+
+def pool_low_percentile(depth: torch.Tensor, factor: int, percentile: float) -> torch.Tensor:
+    """(N, 9k, 16k) → (N, 9, 16): the ``percentile`` quantile (near side) of each k × k block.
+
+    The k-th smallest value with k = ceil(percentile · factor²), at least 1: a ball covering that
+    many pixels of a block survives pooling; fewer stray pixels do not.
+    """
+    if factor == 1:
+        return depth
+    n, h, w = depth.shape
+    blocks = depth.reshape(n, h // factor, factor, w // factor, factor).permute(0, 1, 3, 2, 4)
+    blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
+    kth = max(1, math.ceil(percentile * factor * factor))
+    return blocks.kthvalue(kth, dim=-1).values
+
+
+def normalize_depth(depth: torch.Tensor, near: float, far: float) -> torch.Tensor:
+    """(clip(d, near, far) − near) / (far − near): ball pixels < 1, empty pixels exactly 1."""
+    return (depth.clamp(near, far) - near) / (far - near)
+
+
+def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: torch.Generator) -> torch.Tensor:
+    """Sim-to-real corruption of (N, 9, 16) masked depth in metres; each knob touches only its part.
+
+    - edge flicker: pixels bordering the ball take the nearest neighbouring ball depth;
+    - depth jitter: Gaussian noise on ball pixels;
+    - pixel dropout: ball pixels read empty;
+    - whole-ball dropout: the entire frame reads empty.
+    """
+    ball = depth < far
+    out = depth
+    if cfg.edge_flicker > 0:
+        near_ball = F.max_pool2d(ball.float().unsqueeze(1), 3, stride=1, padding=1).squeeze(1) > 0
+        border = near_ball & ~ball
+        ball_depth = torch.where(ball, depth, torch.full_like(depth, float("inf")))
+        neighbour = -F.max_pool2d(-ball_depth.unsqueeze(1), 3, stride=1, padding=1).squeeze(1)
+        flip = border & (torch.rand(depth.shape, generator=gen, device=depth.device) < cfg.edge_flicker)
+        out = torch.where(flip, neighbour, out)
+    if cfg.depth_jitter > 0:
+        noise = cfg.depth_jitter * torch.randn(depth.shape, generator=gen, device=depth.device)
+        out = torch.where(ball, (out + noise).clamp(max=far - 1e-4), out)
+    if cfg.pixel_dropout > 0:
+        drop = ball & (torch.rand(depth.shape, generator=gen, device=depth.device) < cfg.pixel_dropout)
+        out = torch.where(drop, torch.full_like(out, far), out)
+    if cfg.ball_dropout > 0:
+        gone = torch.rand(depth.shape[0], generator=gen, device=depth.device) < cfg.ball_dropout
+        out = torch.where(gone.view(-1, 1, 1), torch.full_like(out, far), out)
+    return out
+
+
+class FrameStack:
+    """Per-world ring buffer of normalised frames; ``stacked()`` gives the frames at ``offsets``
+    control steps ago, newest first. All worlds advance together, so the write slot is a Python
+    integer (no host sync)."""
+
+    def __init__(self, num_worlds: int, offsets: tuple[int, ...], frame_size: int, device):
+        self.offsets = offsets
+        self.length = max(offsets) + 1
+        self.buffer = torch.ones(num_worlds, self.length, frame_size, device=device)  # (N, L, 144)
+        self.head = 0
+
+    def push(self, frame: torch.Tensor, reset: torch.Tensor) -> None:
+        """Append ``frame`` (N, 144); worlds in ``reset`` get every slot filled with it."""
+        self.head = (self.head + 1) % self.length
+        self.buffer[:, self.head] = frame
+        self.buffer = torch.where(reset.view(-1, 1, 1), frame.unsqueeze(1).expand_as(self.buffer), self.buffer)
+
+    def stacked(self) -> torch.Tensor:
+        """(N, len(offsets) · 144), newest first."""
+        slots = [(self.head - o) % self.length for o in self.offsets]
+        return self.buffer[:, slots].reshape(self.buffer.shape[0], -1)
+
+
+class DepthCamera:
+    """The head camera of every world, rendered by MuJoCo-Warp's ray tracer as masked depth.
+
+    Only the ball's group and the robot's collision group are traced: the robot's own limbs occlude
+    the ball, and segmentation (not depth alone) decides which pixels are ball.
+    """
+
+    def __init__(self, sim: BatchedSim, cfg: PerceptionCfg):
+        self.sim = sim
+        self.cfg = cfg
+        k = cfg.supersample
+        self.width, self.height = FRAME_W * k, FRAME_H * k
+        with wp.ScopedDevice(sim.wp_device):
+            self.rc = mjw.create_render_context(
+                sim.mj_model, nworld=sim.num_worlds, cam_res=(self.width, self.height), render_rgb=False,
+                render_depth=True, render_seg=True, enabled_geom_groups=[BALL_GROUP, ROBOT_COLLISION_GROUP],
+                cam_active=[HEAD_CAMERA], use_textures=False, use_shadows=False)
+            self._offset = int(self.rc.depth_adr.numpy()[0])
+            self._masked = wp.zeros((sim.num_worlds, self.width * self.height), dtype=float)
+        self.masked = wp.to_torch(self._masked)  # (N, H·W) metres, far where no ball
+
+    def _render(self) -> None:
+        sim = self.sim
+        mjw.refit_bvh(sim.model, sim.data, self.rc)
+        mjw.render(sim.model, sim.data, self.rc)
+        wp.launch(_mask_ball_depth, dim=(sim.num_worlds, self.width * self.height),
+                  inputs=[self.rc.depth_data, self.rc.seg_data, self._offset, sim.index.ball_geom,
+                          self.cfg.far, self._masked])
+
+    def render(self) -> torch.Tensor:
+        """(N, 9, 16) masked depth in metres of the current state (pooled when supersampled)."""
+        self.sim.run_graph("render", self._render)
+        full = self.masked.view(-1, self.height, self.width)
+        return pool_low_percentile(full, self.cfg.supersample, self.cfg.pool_percentile)
+
+
+def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_pos_w: torch.Tensor,
+                  active: torch.Tensor, sim_cfg: SimCfg) -> torch.Tensor:
+    """Oracle aim (N,): gimbal pitch that puts the ball on the optical axis's elevation.
+
+    Elevation of the ball seen from the camera mount in the torso frame, minus the fixed 20° mount
+    pitch, clamped to ± gimbal_range; 0 (nominal) where no ball is in flight.
+    """
+    rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
+    mount = torso_pos_w + (rot @ torch.tensor(CAMERA_MOUNT_POS, device=rot.device)).squeeze(-1)
+    rel_t = (rot.transpose(-1, -2) @ (ball_pos_w - mount).unsqueeze(-1)).squeeze(-1)
+    elevation = torch.atan2(rel_t[:, 2], rel_t[:, 0])
+    limit = math.radians(sim_cfg.gimbal_range)
+    pitch = (elevation - math.radians(sim_cfg.camera_pitch)).clamp(-limit, limit)
+    return torch.where(active, pitch, torch.zeros_like(pitch))
+
+
+class Perception:
+    """The perception part of the actor observation for ``env.perception`` ∈ {state, fixed_camera, gimbal}."""
+
+    def __init__(self, cfg: EnvCfg, sim_cfg: SimCfg, sim: BatchedSim, gen: torch.Generator):
+        self.mode = cfg.perception
+        self.cfg = cfg.camera
+        self.sim_cfg = sim_cfg
+        self.sim = sim
+        self.gen = gen
+        self.randomize = cfg.camera.randomize
+        self.uses_camera = self.mode in ("fixed_camera", "gimbal")
+        n = sim.num_worlds
+        self.visible = torch.zeros(n, dtype=torch.bool, device=sim.torch_device)
+        """(N,) ball pixels in the current clean frame (camera modes) / ball in flight (state)."""
+        if self.uses_camera:
+            self.camera = DepthCamera(sim, cfg.camera)
+            self.stack = FrameStack(n, cfg.camera.frame_offsets, FRAME_SIZE, sim.torch_device)
+            self.frame_m = torch.full((n, FRAME_H, FRAME_W), cfg.camera.far, device=sim.torch_device)
+            """(N, 9, 16) the latest clean masked depth, metres."""
+        if self.mode == "gimbal":
+            if sim.index.gimbal_qpos is None:
+                raise ValueError("perception=gimbal needs the scene built with gimbal=True")
+            self._torso = mujoco.mj_name2id(sim.mj_model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
+            self._gimbal_ctrl = sim.mj_model.nu - 1
+
+    @property
+    def dim(self) -> int:
+        """Size of the perception part of the actor vector."""
+        return len(self.cfg.frame_offsets) * FRAME_SIZE if self.uses_camera else 6
+
+    def gimbal_angle(self) -> torch.Tensor:
+        """(N, 1) gimbal pitch, rad (gimbal mode)."""
+        return self.sim.qpos[:, self.sim.index.gimbal_qpos].unsqueeze(-1)
+
+    def aim(self, ball_pos_w: torch.Tensor, active: torch.Tensor, ctrl: torch.Tensor) -> None:
+        """Gimbal mode: write the oracle aim into the gimbal's servo target column of ``ctrl``."""
+        if self.mode != "gimbal":
+            return
+        sim = self.sim
+        ctrl[:, self._gimbal_ctrl] = gimbal_target(sim.xpos[:, self._torso], sim.xquat[:, self._torso],
+                                                   ball_pos_w, active, self.sim_cfg)
+
+    def update(self, reset: torch.Tensor, in_flight: torch.Tensor) -> None:
+        """After the step's state is final: render, corrupt (training), normalise, push the frame."""
+        if not self.uses_camera:
+            self.visible = in_flight
+            return
+        clean = self.camera.render()
+        self.frame_m = clean
+        self.visible = (clean < self.cfg.far).flatten(1).any(-1)
+        seen = randomize_depth(clean, self.cfg.far, self.cfg, self.gen) if self.randomize else clean
+        frame = normalize_depth(seen, self.cfg.near, self.cfg.far).reshape(clean.shape[0], -1)
+        self.stack.push(frame, reset)
+
+    def observation(self, ball_pos_h: torch.Tensor, ball_vel_h: torch.Tensor) -> torch.Tensor:
+        """(N, dim): the oracle's ball state in the heading frame, or the stacked depth frames."""
+        if self.uses_camera:
+            return self.stack.stacked()
+        return torch.cat([ball_pos_h, ball_vel_h], dim=-1)
