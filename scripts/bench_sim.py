@@ -1,13 +1,15 @@
 """Simulator throughput: raw MuJoCo-Warp physics vs DodgeEnv control steps, in one run.
 
     python scripts/bench_sim.py --device cpu --worlds 4 64
-    python scripts/bench_sim.py --device cuda --worlds 1024 4096 8192
+    python scripts/bench_sim.py --device cuda --worlds 1024 4096 8192 --perception state fixed_camera gimbal
 
 Baseline: ``mujoco_warp.step`` of the very same scene and world count, ``substeps`` steps per
 launch (one CUDA graph on the GPU), no Python work between launches. Then ``DodgeEnv.step`` with
-random actions (throws, rewards, resets and observations included). Printed: physics steps/s of
-both (a control step is ``substeps`` physics steps), control steps/s of the env, and the ratio
-env / raw. Results also go to ``--out`` as JSON when given.
+random actions (throws, rewards, resets and observations included) for each perception mode.
+Printed: physics steps/s of both (a control step is ``substeps`` physics steps), control steps/s
+of the env, the ratio env / raw, and for camera modes the time of one render of every world
+(refit + ray trace + mask + pooling) and its share of the env step. Results also go to ``--out``
+as JSON when given.
 """
 
 from __future__ import annotations
@@ -87,10 +89,26 @@ def bench_env(env: DodgeEnv, seconds: float) -> float:
     return n * env.num_envs / (time.perf_counter() - t0)
 
 
+def bench_render(env: DodgeEnv, seconds: float) -> float:
+    """Seconds per ``DepthCamera.render()`` of all worlds (0 for the state oracle)."""
+    if not env.perception.uses_camera:
+        return 0.0
+    cam = env.perception.camera
+    cam.render()
+    _sync(env.sim.device)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        cam.render()
+        n += 1
+    _sync(env.sim.device)
+    return (time.perf_counter() - t0) / n
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--worlds", type=int, nargs="+", default=[4, 64])
+    ap.add_argument("--perception", nargs="+", default=["state"], choices=["state", "fixed_camera", "gimbal"])
     ap.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
     ap.add_argument("--config", default="base.yaml")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
@@ -99,24 +117,31 @@ def main(argv=None) -> None:
 
     rows = []
     for n in args.worlds:
-        cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}", *args.set])
-        env = DodgeEnv(cfg)
-        raw = bench_raw(env, args.seconds)
-        ctrl = bench_env(env, args.seconds)
-        rows.append(dict(worlds=n, raw_physics_steps_s=raw, env_control_steps_s=ctrl,
-                         env_physics_steps_s=ctrl * env.sim.substeps, ratio=ctrl * env.sim.substeps / raw))
-        name = device_name(env.sim.device)
-        print(f"[{n} worlds] raw {raw:,.0f} physics steps/s, env {ctrl:,.0f} control steps/s", flush=True)
-        del env
-        if args.device != "cpu" and torch.cuda.is_available():
-            torch.cuda.empty_cache()
+        for mode in args.perception:
+            cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}",
+                                            f"env.perception={mode}", *args.set])
+            env = DodgeEnv(cfg)
+            raw = bench_raw(env, args.seconds)
+            ctrl = bench_env(env, args.seconds)
+            render_s = bench_render(env, args.seconds / 2)
+            step_s = n / ctrl
+            rows.append(dict(worlds=n, perception=mode, raw_physics_steps_s=raw, env_control_steps_s=ctrl,
+                             env_physics_steps_s=ctrl * env.sim.substeps, ratio=ctrl * env.sim.substeps / raw,
+                             step_ms=1e3 * step_s, render_ms=1e3 * render_s, render_share=render_s / step_s))
+            name = device_name(env.sim.device)
+            print(f"[{n} worlds, {mode}] raw {raw:,.0f} physics steps/s, env {ctrl:,.0f} control steps/s, "
+                  f"render {1e3 * render_s:.2f} ms of {1e3 * step_s:.2f} ms", flush=True)
+            del env
+            if args.device != "cpu" and torch.cuda.is_available():
+                torch.cuda.empty_cache()
 
     print(f"\nDevice: {name}; {cfg.sim.substeps} physics substeps per control step; mujoco_warp {mjw.__version__}")
-    print("| worlds | raw mjwarp physics steps/s | DodgeEnv control steps/s | DodgeEnv physics-equiv steps/s | env / raw |")
-    print("|---:|---:|---:|---:|---:|")
+    print("| worlds | perception | raw mjwarp physics steps/s | DodgeEnv control steps/s | env physics-equiv / raw "
+          "| step ms | render ms | render share |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['worlds']} | {r['raw_physics_steps_s']:,.0f} | {r['env_control_steps_s']:,.0f} | "
-              f"{r['env_physics_steps_s']:,.0f} | {r['ratio']:.2f} |")
+        print(f"| {r['worlds']} | {r['perception']} | {r['raw_physics_steps_s']:,.0f} | {r['env_control_steps_s']:,.0f} "
+              f"| {r['ratio']:.2f} | {r['step_ms']:.2f} | {r['render_ms']:.2f} | {100 * r['render_share']:.0f} % |")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"device": name, "rows": rows}, indent=2))
