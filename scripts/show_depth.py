@@ -44,7 +44,7 @@ def main(argv=None) -> None:
                                     f"env.camera.randomize={'true' if args.randomize else 'false'}"])
     env = DodgeEnv(cfg, freeze_robot=True)
     throws = seeded_throws(n, args.seed, cfg.env.throws)
-    env.launcher.set_schedule(throws.index(torch.arange(n).unsqueeze(1)), torch.full((n, 1), 0.1))
+    env.set_throw_schedule(throws.index(torch.arange(n).unsqueeze(1)), torch.full((n, 1), 0.1))
     env._reset(torch.ones(n, dtype=torch.bool))
     slot = env.layout["depth"]
     rec = None

@@ -178,7 +178,7 @@ def test_time_out_and_nan_worlds_reset():
 
 def _replay(env, throws, delay=0.06):
     """World i fires throws[i] ``delay`` s after a reset to heading 0, then no more."""
-    env.launcher.set_schedule(throws.index(torch.arange(env.num_envs).unsqueeze(1)), torch.full((env.num_envs, 1), delay))
+    env.set_throw_schedule(throws.index(torch.arange(env.num_envs).unsqueeze(1)), torch.full((env.num_envs, 1), delay))
     all_worlds = torch.ones(env.num_envs, dtype=torch.bool)
     env._reset(all_worlds)
     q = env.reset_qpos.clone()

@@ -94,9 +94,16 @@ def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: t
 
 
 class DodgeEnv(VecEnv):
-    """N dodgeball worlds. ``freeze_robot=True`` holds every robot in its reset pose (the statue floor)."""
+    """N dodgeball worlds. ``freeze_robot=True`` holds every robot in its reset pose (the statue floor).
 
-    def __init__(self, cfg: Config, freeze_robot: bool = False):
+    On CUDA (``cuda_graph=True``) the whole control step — torch work and warp kernels — is captured
+    as one CUDA graph at the third step and replayed from then on: the returned observations,
+    rewards, dones and extras are then the same tensors every step, overwritten in place. Settings
+    read on the host (``freeze_robot``, a throw schedule) are baked in at capture; change them
+    through ``set_throw_schedule`` / ``set_freeze_robot``, which drop the graph.
+    """
+
+    def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool = True):
         env = cfg.env
         if env.barrier != "none":
             raise NotImplementedError(f"env.barrier={env.barrier!r}: barrier modes are not built yet "
@@ -133,6 +140,7 @@ class DodgeEnv(VecEnv):
         self._soft_lo, self._soft_hi = mid - half, mid + half
         self._robot_nq = ix.ball_qpos.start  # robot coordinates come first in qpos/qvel
         self._robot_nv = ix.ball_qvel.start
+        self._ball_parked = torch.tensor([*BALL_PARK, 1.0, 0.0, 0.0, 0.0], **f32)  # qpos of a ball out of play
 
         self.actions = torch.zeros(n, self.num_actions, **f32)
         self.last_actions = torch.zeros_like(self.actions)
@@ -154,6 +162,11 @@ class DodgeEnv(VecEnv):
         """(N,) the robot fell during the last step (before auto-reset)."""
         self.last_flight_end = torch.zeros_like(self.last_hit)
         """(N,) a throw's flight ended without a hit during the last step."""
+        self.use_cuda_graph = cuda_graph and self.sim.device == "cuda"
+        self._graph = None
+        self._graph_out = None
+        self._eager_steps = 0
+        self._actions_in = torch.zeros(n, self.num_actions, **f32)
         everyone = torch.ones(n, dtype=torch.bool, device=dev)
         self._reset(everyone)
         self.sim.forward()
@@ -209,7 +222,42 @@ class DodgeEnv(VecEnv):
         if actions.shape != (self.num_envs, self.num_actions):
             raise ValueError(f"actions: expected shape ({self.num_envs}, {self.num_actions}), "
                              f"got {tuple(actions.shape)}")
+        self._actions_in.copy_(actions)
+        if not self.use_cuda_graph:
+            return self._step()
+        if self._graph is None:
+            if self._eager_steps < 2:  # warm-up: compiles kernels and captures the warp graphs
+                self._eager_steps += 1
+                return self._step()
+            self._capture()
+        self._graph.replay()
+        return self._graph_out
+
+    def _capture(self) -> None:
+        graph = torch.cuda.CUDAGraph()
+        if hasattr(graph, "register_generator_state"):
+            graph.register_generator_state(self.gen)
+        torch.cuda.synchronize()
+        with self.sim.recorded_by_torch(), torch.cuda.graph(graph):
+            self._graph_out = self._step()
+        self._graph = graph
+
+    def drop_graph(self) -> None:
+        """Forget the captured step (the next steps run eagerly, then capture again)."""
+        self._graph, self._graph_out, self._eager_steps = None, None, 0
+
+    def set_freeze_robot(self, freeze: bool) -> None:
+        self.freeze_robot = freeze
+        self.drop_graph()
+
+    def set_throw_schedule(self, throws, delays: torch.Tensor) -> None:
+        """Replay ``throws`` (fields (N, K, …)) after ``delays`` (N, K) s; see ``Launcher.set_schedule``."""
+        self.launcher.set_schedule(throws, delays)
+        self.drop_graph()
+
+    def _step(self):
         sim, ix = self.sim, self.sim.index
+        actions = self._actions_in
         self.last_actions.copy_(self.actions)
         self.actions.copy_(actions)
         q_target = self.default_joint_pos + self.action_scale * self.actions
@@ -229,14 +277,17 @@ class DodgeEnv(VecEnv):
             st["base_lin_vel_w"][:, :2], self.physics_dt)
 
         # terminations
-        fall, self.collapse_time = fall_state(st["pelvis_pos_w"][:, 2], projected_gravity(st["quat"]),
-                                              self.collapse_time, self.dt, self.cfg.env)
+        fall, collapse_time = fall_state(st["pelvis_pos_w"][:, 2], projected_gravity(st["quat"]),
+                                         self.collapse_time, self.dt, self.cfg.env)
+        self.collapse_time.copy_(collapse_time)
         nan = ~(torch.isfinite(sim.qpos).all(-1) & torch.isfinite(sim.qvel).all(-1))
         terminated = (hit | fall) & ~nan
         time_out = (self.episode_length_buf >= self.max_episode_length) | nan
 
         reward = self._rewards(st, in_flight, fall)
-        self.last_hit, self.last_fall, self.last_flight_end = hit, fall & ~nan, self.launcher.ended.clone()
+        self.last_hit.copy_(hit)
+        self.last_fall.copy_(fall & ~nan)
+        self.last_flight_end.copy_(self.launcher.ended)
 
         # ball writes: launches and parked balls (flight ended), then auto-reset
         done = terminated | time_out
@@ -261,7 +312,7 @@ class DodgeEnv(VecEnv):
         ix = self.sim.index
         qpos, qvel = self.sim.qpos.clone(), self.sim.qvel.clone()
         b = ix.ball_qpos.start
-        parked = torch.tensor([*BALL_PARK, 1.0, 0.0, 0.0, 0.0], device=self.device)
+        parked = self._ball_parked
         launch_q = torch.cat([pos_w, parked[3:].expand_as(qpos[:, b + 3 : b + 7])], dim=-1)
         ball_q = torch.where(fire.unsqueeze(-1), launch_q, qpos[:, ix.ball_qpos])
         ball_q = torch.where(park.unsqueeze(-1), parked.expand_as(ball_q), ball_q)
@@ -285,8 +336,8 @@ class DodgeEnv(VecEnv):
         qpos[:, self._jq] += env.reset_joint_noise * noise
         qvel = torch.zeros_like(self.sim.qvel)
         self.sim.write_state(mask, qpos, qvel)
-        self.reset_qpos = torch.where(mask.unsqueeze(-1), qpos, self.reset_qpos)
-        self.home_xy = torch.where(mask.unsqueeze(-1), qpos[:, :2], self.home_xy)
+        self.reset_qpos.copy_(torch.where(mask.unsqueeze(-1), qpos, self.reset_qpos))
+        self.home_xy.copy_(torch.where(mask.unsqueeze(-1), qpos[:, :2], self.home_xy))
         for buf in (self.actions, self.last_actions):
             buf.masked_fill_(mask.unsqueeze(-1), 0.0)
         self.episode_length_buf.masked_fill_(mask, 0)
@@ -362,7 +413,7 @@ class DodgeEnv(VecEnv):
         frame = self._proprio_frame(st)  # (N, 96)
         rolled = torch.cat([self._history[:, 1:], frame.unsqueeze(1)], dim=1)
         filled = frame.unsqueeze(1).expand_as(self._history)
-        self._history = torch.where(reset.view(-1, 1, 1), filled, rolled)
+        self._history.copy_(torch.where(reset.view(-1, 1, 1), filled, rolled))
         proprio = self._history.reshape(self.num_envs, -1)[:, self._history_perm]
         ball_rel_w = st["ball_pos_w"] - st["pelvis_pos_w"]
         ball_pos_h = rotate_yaw_inverse(ball_rel_w, st["yaw"])

@@ -159,7 +159,8 @@ class Launcher:
 
     Random mode draws throws from ``cfg`` on a timer (1–4 s after the previous ball landed or left),
     with ``standing_fraction`` of worlds ball-free for the whole episode. ``set_schedule`` switches
-    to replay: world i fires throws[i, k] after delays[i, k] seconds, then no more.
+    to replay: world i fires throws[i, k] after delays[i, k] seconds, then no more. State tensors are
+    updated in place (their storage never changes), so a step can be captured as a CUDA graph.
     """
 
     def __init__(self, cfg: ThrowCfg, num_worlds: int, device, gen: torch.Generator, control_dt: float):
@@ -233,8 +234,8 @@ class Launcher:
             standing = torch.rand(self.n, generator=self.gen, device=self.device) < self.cfg.standing_fraction
         else:
             standing = torch.zeros_like(self.standing)
-        self.standing = torch.where(mask, standing, self.standing)
-        self.timer = self._draw_timer(mask)
+        self.standing.copy_(torch.where(mask, standing, self.standing))
+        self.timer.copy_(self._draw_timer(mask))
 
     def update(self, ball_pos_w: torch.Tensor, ball_floor: torch.Tensor, base_xy: torch.Tensor,
                yaw: torch.Tensor, base_vel_xy: torch.Tensor, physics_dt: float):
@@ -243,26 +244,26 @@ class Launcher:
         Returns ``(launch_mask, pos_w, vel_w, radius, park_mask)``: the worlds to (re)write the ball of.
         Ends a flight when the ball touched the floor, left play (too far) or flew too long.
         """
-        self.flight_elapsed = torch.where(self.in_flight, self.flight_elapsed + self.dt, self.flight_elapsed)
+        self.flight_elapsed.copy_(torch.where(self.in_flight, self.flight_elapsed + self.dt, self.flight_elapsed))
         far = torch.linalg.norm(ball_pos_w[:, :2] - base_xy, dim=-1) > 15.0
         end = self.in_flight & (ball_floor | far | (self.flight_elapsed > self.cfg.max_flight))
         self.in_flight &= ~end
         self._next += end.long()
-        self.timer = self._draw_timer(end)
-        self.ended = end
+        self.timer.copy_(self._draw_timer(end))
+        self.ended.copy_(end)
 
         waiting = ~self.in_flight & ~self.standing
-        self.timer = torch.where(waiting & ~end, self.timer - self.dt, self.timer)
+        self.timer.copy_(torch.where(waiting & ~end, self.timer - self.dt, self.timer))
         fire = waiting & ~end & (self.timer < 0.5 * self.dt)  # the control step nearest the delay
         throws = self._next_throws()
         lead = base_vel_xy if (self.cfg.velocity_lead and self._schedule is None) else None
         pos_w, vel_w, aim_w = launch_state(throws, base_xy, yaw, lead, physics_dt)
         m3 = fire.unsqueeze(-1)
-        self.aim_w = torch.where(m3, aim_w, self.aim_w)
-        self.flight_time = torch.where(fire, throws.flight_time, self.flight_time)
-        self.up = torch.where(fire, throws.up, self.up)
+        self.aim_w.copy_(torch.where(m3, aim_w, self.aim_w))
+        self.flight_time.copy_(torch.where(fire, throws.flight_time, self.flight_time))
+        self.up.copy_(torch.where(fire, throws.up, self.up))
         self.in_flight |= fire
         self.flight_elapsed.masked_fill_(fire, 0.0)
         self.throws_fired += fire.long()
-        self.launched = fire
+        self.launched.copy_(fire)
         return fire, pos_w, vel_w, throws.radius, end

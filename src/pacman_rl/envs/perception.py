@@ -98,25 +98,25 @@ def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: to
 
 class FrameStack:
     """Per-world ring buffer of normalised frames; ``stacked()`` gives the frames at ``offsets``
-    control steps ago, newest first. All worlds advance together, so the write slot is a Python
-    integer (no host sync)."""
+    control steps ago, newest first. All worlds advance together; the write slot lives on the
+    device and every update is in place, so a step can be captured as a CUDA graph."""
 
     def __init__(self, num_worlds: int, offsets: tuple[int, ...], frame_size: int, device):
-        self.offsets = offsets
+        self.offsets = torch.tensor(offsets, device=device)
         self.length = max(offsets) + 1
         self.buffer = torch.ones(num_worlds, self.length, frame_size, device=device)  # (N, L, 144)
-        self.head = 0
+        self.head = torch.zeros(1, dtype=torch.long, device=device)
 
     def push(self, frame: torch.Tensor, reset: torch.Tensor) -> None:
         """Append ``frame`` (N, 144); worlds in ``reset`` get every slot filled with it."""
-        self.head = (self.head + 1) % self.length
-        self.buffer[:, self.head] = frame
-        self.buffer = torch.where(reset.view(-1, 1, 1), frame.unsqueeze(1).expand_as(self.buffer), self.buffer)
+        self.head.copy_((self.head + 1) % self.length)
+        self.buffer.index_copy_(1, self.head, frame.unsqueeze(1))
+        self.buffer.copy_(torch.where(reset.view(-1, 1, 1), frame.unsqueeze(1).expand_as(self.buffer), self.buffer))
 
     def stacked(self) -> torch.Tensor:
         """(N, len(offsets) · 144), newest first."""
-        slots = [(self.head - o) % self.length for o in self.offsets]
-        return self.buffer[:, slots].reshape(self.buffer.shape[0], -1)
+        slots = (self.head - self.offsets) % self.length
+        return self.buffer.index_select(1, slots).reshape(self.buffer.shape[0], -1)
 
 
 class DepthCamera:
@@ -156,14 +156,14 @@ class DepthCamera:
 
 
 def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_pos_w: torch.Tensor,
-                  active: torch.Tensor, sim_cfg: SimCfg) -> torch.Tensor:
+                  active: torch.Tensor, sim_cfg: SimCfg, mount_t: torch.Tensor | None = None) -> torch.Tensor:
     """Oracle aim (N,): gimbal pitch that puts the ball on the optical axis's elevation.
 
     Elevation of the ball seen from the camera mount in the torso frame, minus the fixed 20° mount
     pitch, clamped to ± gimbal_range; 0 (nominal) where no ball is in flight.
     """
     rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
-    mount = torso_pos_w + (rot @ torch.tensor(CAMERA_MOUNT_POS, device=rot.device)).squeeze(-1)
+    mount = torso_pos_w + rot @ torso_pos_w.new_tensor(CAMERA_MOUNT_POS)
     rel_t = (rot.transpose(-1, -2) @ (ball_pos_w - mount).unsqueeze(-1)).squeeze(-1)
     elevation = torch.atan2(rel_t[:, 2], rel_t[:, 0])
     limit = math.radians(sim_cfg.gimbal_range)
@@ -195,6 +195,7 @@ class Perception:
                 raise ValueError("perception=gimbal needs the scene built with gimbal=True")
             self._torso = mujoco.mj_name2id(sim.mj_model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
             self._gimbal_ctrl = sim.mj_model.nu - 1
+            self._mount_t = torch.tensor(CAMERA_MOUNT_POS, device=sim.torch_device)
 
     @property
     def dim(self) -> int:
@@ -211,16 +212,16 @@ class Perception:
             return
         sim = self.sim
         ctrl[:, self._gimbal_ctrl] = gimbal_target(sim.xpos[:, self._torso], sim.xquat[:, self._torso],
-                                                   ball_pos_w, active, self.sim_cfg)
+                                                   ball_pos_w, active, self.sim_cfg, self._mount_t)
 
     def update(self, reset: torch.Tensor, in_flight: torch.Tensor) -> None:
         """After the step's state is final: render, corrupt (training), normalise, push the frame."""
         if not self.uses_camera:
-            self.visible = in_flight
+            self.visible.copy_(in_flight)
             return
         clean = self.camera.render()
-        self.frame_m = clean
-        self.visible = (clean < self.cfg.far).flatten(1).any(-1)
+        self.frame_m.copy_(clean)
+        self.visible.copy_((clean < self.cfg.far).flatten(1).any(-1))
         seen = randomize_depth(clean, self.cfg.far, self.cfg, self.gen) if self.randomize else clean
         frame = normalize_depth(seen, self.cfg.near, self.cfg.far).reshape(clean.shape[0], -1)
         self.stack.push(frame, reset)

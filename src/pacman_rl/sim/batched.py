@@ -11,6 +11,8 @@ State read after ``step()``: ``qpos``/``qvel`` are the integrated state; body po
 
 from __future__ import annotations
 
+import contextlib
+
 import mujoco
 import mujoco_warp as mjw
 import numpy as np
@@ -181,6 +183,7 @@ class BatchedSim:
 
         self._default_qpos = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.torch_device)
         self._graphs: dict[str, object] = {}
+        self._recorded_by_torch = False
 
     # ------------------------------------------------------------------ stepping
 
@@ -208,19 +211,34 @@ class BatchedSim:
         mjw.com_vel(self.model, self.data)
 
     def run_graph(self, key: str, fn) -> None:
-        """Run ``fn`` (warp launches only) on the sim's device; on CUDA capture it once as graph
-        ``key`` (after one warm-up call that compiles and loads every kernel) and replay it."""
+        """Run ``fn`` (warp launches only) on the sim's device, on torch's current stream so warp and
+        torch work stay ordered. On CUDA, capture it once as warp graph ``key`` (after one warm-up
+        call that compiles and loads every kernel) and replay it; inside ``recorded_by_torch`` the
+        launches go straight into the enclosing torch CUDA graph instead."""
         with wp.ScopedDevice(self.wp_device):
             if self.device != "cuda":
                 fn()
                 return
-            graph = self._graphs.get(key)
-            if graph is None:
-                fn()
-                with wp.ScopedCapture() as capture:
+            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+                if self._recorded_by_torch:
                     fn()
-                graph = self._graphs[key] = capture.graph
-            wp.capture_launch(graph)
+                    return
+                graph = self._graphs.get(key)
+                if graph is None:
+                    fn()
+                    with wp.ScopedCapture() as capture:
+                        fn()
+                    graph = self._graphs[key] = capture.graph
+                wp.capture_launch(graph)
+
+    @contextlib.contextmanager
+    def recorded_by_torch(self):
+        """While active, ``run_graph`` launches its kernels directly (for capture by ``torch.cuda.graph``)."""
+        self._recorded_by_torch = True
+        try:
+            yield
+        finally:
+            self._recorded_by_torch = False
 
     def step(self, q_target: torch.Tensor | None = None) -> None:
         """One control step: write the (N, nu) position targets, run ``substeps`` physics steps."""
