@@ -1,4 +1,4 @@
-# Grid cell: no barrier shaping, state-oracle perception.
+# Grid cell: barrier none, perception state.
 defaults: base.yaml
 env:
   perception: state

@@ -1,7 +1,11 @@
 """Simulator throughput: raw MuJoCo-Warp physics vs DodgeEnv control steps, in one run.
 
+Cells: every ``--perception`` mode with no barrier, then every ``--barrier`` mode with the state
+oracle, so each row differs from the ``state``/``none`` row in one thing.
+
     python scripts/bench_sim.py --device cpu --worlds 4 64
-    python scripts/bench_sim.py --device cuda --worlds 1024 4096 8192 --perception state fixed_camera gimbal
+    python scripts/bench_sim.py --device cuda --worlds 1024 4096 8192 --perception state fixed_camera gimbal \
+        --barrier link_cbf joint_cbf joint_cbf_filter
 
 Baseline: ``mujoco_warp.step`` of the very same scene and world count, ``substeps`` steps per
 launch (one CUDA graph on the GPU), no Python work between launches. Then ``DodgeEnv.step`` with
@@ -109,6 +113,8 @@ def main(argv=None) -> None:
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--worlds", type=int, nargs="+", default=[4, 64])
     ap.add_argument("--perception", nargs="+", default=["state"], choices=["state", "fixed_camera", "gimbal"])
+    ap.add_argument("--barrier", nargs="+", default=["none"],
+                    choices=["none", "link_cbf", "joint_cbf", "joint_cbf_filter"])
     ap.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
     ap.add_argument("--config", default="base.yaml")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
@@ -116,31 +122,32 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
 
     rows = []
+    cells = [(p, "none") for p in args.perception] + [("state", b) for b in args.barrier if b != "none"]
     for n in args.worlds:
-        for mode in args.perception:
+        for mode, barrier in cells:
             cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}",
-                                            f"env.perception={mode}", *args.set])
+                                            f"env.perception={mode}", f"env.barrier={barrier}", *args.set])
             env = DodgeEnv(cfg)
             raw = bench_raw(env, args.seconds)
             ctrl = bench_env(env, args.seconds)
             render_s = bench_render(env, args.seconds / 2)
             step_s = n / ctrl
-            rows.append(dict(worlds=n, perception=mode, raw_physics_steps_s=raw, env_control_steps_s=ctrl,
+            rows.append(dict(worlds=n, perception=mode, barrier=barrier, raw_physics_steps_s=raw, env_control_steps_s=ctrl,
                              env_physics_steps_s=ctrl * env.sim.substeps, ratio=ctrl * env.sim.substeps / raw,
                              step_ms=1e3 * step_s, render_ms=1e3 * render_s, render_share=render_s / step_s))
             name = device_name(env.sim.device)
-            print(f"[{n} worlds, {mode}] raw {raw:,.0f} physics steps/s, env {ctrl:,.0f} control steps/s, "
+            print(f"[{n} worlds, {mode}, {barrier}] raw {raw:,.0f} physics steps/s, env {ctrl:,.0f} control steps/s, "
                   f"render {1e3 * render_s:.2f} ms of {1e3 * step_s:.2f} ms", flush=True)
             del env
             if args.device != "cpu" and torch.cuda.is_available():
                 torch.cuda.empty_cache()
 
     print(f"\nDevice: {name}; {cfg.sim.substeps} physics substeps per control step; mujoco_warp {mjw.__version__}")
-    print("| worlds | perception | raw mjwarp physics steps/s | DodgeEnv control steps/s | env physics-equiv / raw "
-          "| step ms | render ms | render share |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|")
+    print("| worlds | perception | barrier | raw mjwarp physics steps/s | DodgeEnv control steps/s "
+          "| env physics-equiv / raw | step ms | render ms | render share |")
+    print("|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['worlds']} | {r['perception']} | {r['raw_physics_steps_s']:,.0f} | {r['env_control_steps_s']:,.0f} "
+        print(f"| {r['worlds']} | {r['perception']} | {r['barrier']} | {r['raw_physics_steps_s']:,.0f} | {r['env_control_steps_s']:,.0f} "
               f"| {r['ratio']:.2f} | {r['step_ms']:.2f} | {r['render_ms']:.2f} | {100 * r['render_share']:.0f} % |")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

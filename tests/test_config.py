@@ -19,6 +19,14 @@ def test_base_and_cell_configs_load():
     assert load_config(CONFIG_DIR / "none_state.yaml") == cell  # a path works too
 
 
+def test_every_grid_cell_has_a_config():
+    for barrier in ("none", "link_cbf", "joint_cbf"):
+        for short, mode in (("state", "state"), ("fixedcam", "fixed_camera"), ("gimbal", "gimbal")):
+            cfg = load_config(f"{barrier}_{short}.yaml")
+            assert (cfg.env.barrier, cfg.env.perception) == (barrier, mode)
+            assert cfg.env.num_envs == 8192  # everything else from base.yaml
+
+
 def test_overrides_apply_with_types():
     cfg = load_config("none_state.yaml", ["device=cpu", "env.num_envs=8", "env.throws.radius=[0.08, 0.1]",
                                           "env.rewards.fall=-100"])

@@ -128,6 +128,34 @@ class PerceptionCfg:
 
 
 @dataclass
+class BarrierCfg:
+    """Link-CBF and Joint-CBF parameters (SPEC §6)."""
+
+    margin: float = 0.05
+    """Added to every collision radius to make a link's effective radius, m."""
+    point_spacing: float = 1.0
+    """Largest gap between the spheres that cover a capsule, in units of their effective radius."""
+    min_ball_speed: float = 0.1
+    """Below this ball speed (m/s) a ball is not a threat and every barrier is off."""
+    link_alpha: float = 1.0
+    """Link-CBF class-K gain α, 1/s."""
+    link_clip: float = 2.0
+    """Link-CBF clip c: r_clear ∈ [−c, 0]."""
+    joint_alpha: float = 1.0
+    """Joint-CBF class-K gain α on the squared barrier, 1/s."""
+    buffer: float = 0.05
+    """Joint-CBF d_buf added to the contact distance, m."""
+    urgency_max: float = 1.0
+    """Joint-CBF urgency margin δ_max, m²/s (not given by the paper: ~20 % of 2 rᵀṗ_b for a ball
+    0.5 m away closing at 5 m/s)."""
+    urgency_time: float = 0.3
+    """Joint-CBF T_alert, s: δ grows from 0 at this time-to-contact to δ_max at contact (about half
+    the flight time; not given by the paper)."""
+    safe_distance: float = 0.1
+    """Joint-CBF buffer cost d_safe on the linear clearance, m."""
+
+
+@dataclass
 class RewardCfg:
     """Reward weights (SPEC §7). Each term is multiplied by its weight and by the control step."""
 
@@ -168,7 +196,9 @@ class EnvCfg:
     perception: Literal["state", "fixed_camera", "gimbal"] = "state"
     """What the actor sees of the ball: ground-truth state, or the masked depth camera."""
     barrier: Literal["none", "link_cbf", "joint_cbf", "joint_cbf_filter"] = "none"
-    """Barrier shaping (joint_cbf_filter is evaluation-only and reads ground-truth ball state)."""
+    """Barrier mode: none; link_cbf (Link-CBF reward); joint_cbf (Joint-CBF shaping, the policy's
+    target is executed); joint_cbf_filter (EVALUATION ONLY: executes the Joint-CBF projection
+    q + v*·Δt of the policy's target, computed from the ground-truth ball state)."""
     history: int = 4
     """Frames of proprioceptive history (term-major)."""
     base_height_target: float = 0.76
@@ -187,6 +217,7 @@ class EnvCfg:
     """Fall: sustained-collapse duration, s."""
     throws: ThrowCfg = field(default_factory=ThrowCfg)
     camera: PerceptionCfg = field(default_factory=PerceptionCfg)
+    barriers: BarrierCfg = field(default_factory=BarrierCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
 
 

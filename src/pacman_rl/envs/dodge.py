@@ -22,6 +22,7 @@ from tensordict import TensorDict
 
 from pacman_rl.config import Config, EnvCfg
 from pacman_rl.envs import rewards as R
+from pacman_rl.envs import barriers as B
 from pacman_rl.envs.launcher import Launcher
 from pacman_rl.envs.perception import FRAME_SIZE, Perception
 from pacman_rl.robot import g1
@@ -105,9 +106,6 @@ class DodgeEnv(VecEnv):
 
     def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool = True):
         env = cfg.env
-        if env.barrier != "none":
-            raise NotImplementedError(f"env.barrier={env.barrier!r}: barrier modes are not built yet "
-                                      "(only 'none' exists so far)")
         self.cfg = cfg
         self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
         self.sim = BatchedSim(build_model(cfg.sim, gimbal=env.perception == "gimbal"), env.num_envs,
@@ -141,6 +139,12 @@ class DodgeEnv(VecEnv):
         self._robot_nq = ix.ball_qpos.start  # robot coordinates come first in qpos/qvel
         self._robot_nv = ix.ball_qvel.start
         self._ball_parked = torch.tensor([*BALL_PARK, 1.0, 0.0, 0.0, 0.0], **f32)  # qpos of a ball out of play
+        bc = env.barriers
+        self.link_table = B.LinkTable.from_model(self.sim.mj_model, ix, margin=bc.margin,
+                                                 spacing=bc.point_spacing, device=dev)
+        self._frames = B.robot_frames(self.sim, ix.root_body)
+        self.joint_cbf: B.JointCBF | None = None
+        """Joint-CBF of the last step's decision (joint_cbf modes)."""
 
         self.actions = torch.zeros(n, self.num_actions, **f32)
         self.last_actions = torch.zeros_like(self.actions)
@@ -265,6 +269,10 @@ class DodgeEnv(VecEnv):
             self._hold_reset_pose()
         ctrl = sim.ctrl.clone()
         ctrl[:, : self.num_actions] = q_target
+        if self.cfg.env.barrier in ("joint_cbf", "joint_cbf_filter"):
+            self.joint_cbf = self._joint_cbf(q_target)
+            if self.cfg.env.barrier == "joint_cbf_filter":  # evaluation only: execute q + v*·Δt
+                ctrl[:, : self.num_actions] = self.joint_cbf.target
         self.perception.aim(sim.qpos[:, ix.ball_qpos][:, :3], self.launcher.in_flight, ctrl)
         sim.step(ctrl)
         self.episode_length_buf += 1
@@ -307,6 +315,27 @@ class DodgeEnv(VecEnv):
         qvel[:, : self._robot_nv] = 0.0
         self.sim.qpos.copy_(qpos)
         self.sim.qvel.copy_(qvel)
+
+    def _threat(self, st: dict, in_flight: torch.Tensor):
+        """Link points (N, P, 3) ×2 and the barrier gate (N,) for the current state."""
+        pos, vel = B.link_points(self.link_table, self._frames)
+        gate = B.threat_gate(in_flight, st["ball_vel_w"], self.cfg.env.barriers.min_ball_speed)
+        return pos, vel, gate
+
+    def _joint_cbf(self, q_target: torch.Tensor) -> B.JointCBF:
+        """The Joint-CBF of the state the policy acted on, for its target ``q_target`` (N, 29)."""
+        st, bc = self._state(), self.cfg.env.barriers
+        pos, vel, gate = self._threat(st, self.launcher.in_flight)
+        return B.joint_cbf(self.link_table, self._frames, pos, vel, st["ball_pos_w"], st["ball_vel_w"],
+                           self.sim.ball_radius, gate, st["joint_pos"], q_target, self.dt,
+                           alpha=bc.joint_alpha, d_buf=bc.buffer, delta_max=bc.urgency_max,
+                           t_alert=bc.urgency_time, d_safe=bc.safe_distance)
+
+    def _link_cbf(self, st: dict, in_flight: torch.Tensor) -> B.LinkCBF:
+        bc = self.cfg.env.barriers
+        pos, vel, gate = self._threat(st, in_flight)
+        return B.link_cbf(st["ball_pos_w"], st["ball_vel_w"], self.sim.ball_radius, pos, vel,
+                          self.link_table.radius, gate, alpha=bc.link_alpha, clip=bc.link_clip)
 
     def _write_ball(self, fire, pos_w, vel_w, radius, park) -> None:
         ix = self.sim.index
@@ -353,7 +382,7 @@ class DodgeEnv(VecEnv):
         w = self.cfg.env.rewards
         rc = self.cfg.env.rewards
         env = self.cfg.env
-        return {
+        table = {
             "distance_to_core": (w.distance_to_core, lambda s: R.distance_to_core(
                 s["ball_pos_w"], s["pelvis_pos_w"], s["base_lin_vel_w"][:, :2])),
             "station_hold": (w.station_hold, lambda s: R.station_hold(
@@ -374,15 +403,23 @@ class DodgeEnv(VecEnv):
             "foot_slip": (w.foot_slip, lambda s: R.foot_slip(
                 self.sim.foot_contact.bool(), self._body_lin_vel_w(self._feet)[..., :2])),
             "self_collision": (w.self_collision, lambda s: R.self_collision(self.sim.self_contacts)),
-            # Link-CBF, Joint-CBF and AMP style rows join this table with the barrier and AMP issues.
         }
+        if env.barrier == "link_cbf":
+            table["link_cbf"] = (w.link_cbf, lambda s: self._link_cbf(s, s["throw"]).r_clear)
+        if env.barrier in ("joint_cbf", "joint_cbf_filter"):
+            table["joint_cbf_correction"] = (w.joint_cbf_correction, lambda s: self.joint_cbf.r_correction)
+            table["joint_cbf_buffer"] = (w.joint_cbf_buffer, lambda s: self.joint_cbf.r_buffer)
+        # The AMP style row joins this table with the training issue.
+        return table
 
     def _rewards(self, st: dict, throw: torch.Tensor, fall: torch.Tensor) -> torch.Tensor:
         st = dict(st, throw=throw, fall=fall)
         total = torch.zeros(self.num_envs, device=self.device)
+        self._step_terms = {}
         for name, (weight, term) in self._reward_terms.items():
             value = weight * term(st) * self.dt
             self.episode_sums[name] += value
+            self._step_terms[name] = value.mean()
             total += value
         return total
 
@@ -396,7 +433,12 @@ class DodgeEnv(VecEnv):
         }
         n_done = done.float().sum().clamp(min=1.0)
         for name, s in self.episode_sums.items():
-            log[f"reward/{name}"] = (s * done).sum() / n_done
+            log[f"episode_reward/{name}"] = (s * done).sum() / n_done  # mean over episodes ending now
+            log[f"step_reward/{name}"] = self._step_terms[name]
+        if self.joint_cbf is not None:
+            log["barrier/filter_acting"] = self.joint_cbf.acting.float().mean()
+            log["barrier/min_clearance"] = torch.where(self.launcher.in_flight, self.joint_cbf.h_min,
+                                                       torch.zeros_like(self.joint_cbf.h_min)).min()
         return log
 
     # ------------------------------------------------------------------ observations

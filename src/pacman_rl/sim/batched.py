@@ -211,25 +211,30 @@ class BatchedSim:
         mjw.com_vel(self.model, self.data)
 
     def run_graph(self, key: str, fn) -> None:
-        """Run ``fn`` (warp launches only) on the sim's device, on torch's current stream so warp and
-        torch work stay ordered. On CUDA, capture it once as warp graph ``key`` (after one warm-up
-        call that compiles and loads every kernel) and replay it; inside ``recorded_by_torch`` the
-        launches go straight into the enclosing torch CUDA graph instead."""
+        """Run ``fn`` (warp launches only) on the sim's device, ordered after the torch work queued
+        before it and before the torch work queued after it. On CUDA, capture it once as warp graph
+        ``key`` (after one warm-up call that compiles and loads every kernel) and replay it; inside
+        ``recorded_by_torch`` the launches go straight into the enclosing torch CUDA graph instead."""
         with wp.ScopedDevice(self.wp_device):
             if self.device != "cuda":
                 fn()
                 return
-            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
-                if self._recorded_by_torch:
+            torch_stream = torch.cuda.current_stream()
+            if self._recorded_by_torch:
+                with wp.ScopedStream(wp.stream_from_torch(torch_stream)):
                     fn()
-                    return
-                graph = self._graphs.get(key)
-                if graph is None:
+                return
+            # warp cannot capture on torch's legacy default stream: run on warp's stream, fenced by events
+            warp_stream = wp.get_stream()
+            warp_stream.wait_stream(wp.stream_from_torch(torch_stream))
+            graph = self._graphs.get(key)
+            if graph is None:
+                fn()
+                with wp.ScopedCapture() as capture:
                     fn()
-                    with wp.ScopedCapture() as capture:
-                        fn()
-                    graph = self._graphs[key] = capture.graph
-                wp.capture_launch(graph)
+                graph = self._graphs[key] = capture.graph
+            wp.capture_launch(graph)
+            torch_stream.wait_stream(torch.cuda.ExternalStream(warp_stream.cuda_stream))
 
     @contextlib.contextmanager
     def recorded_by_torch(self):
