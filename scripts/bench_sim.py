@@ -118,6 +118,7 @@ def main(argv=None) -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
     ap.add_argument("--config", default="base.yaml")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--no-cuda-graph", action="store_true", help="run DodgeEnv.step eagerly (warp graphs only)")
     ap.add_argument("--out", type=Path, default=None, help="write results as JSON here")
     args = ap.parse_args(argv)
 
@@ -127,7 +128,7 @@ def main(argv=None) -> None:
         for mode, barrier in cells:
             cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}",
                                             f"env.perception={mode}", f"env.barrier={barrier}", *args.set])
-            env = DodgeEnv(cfg)
+            env = DodgeEnv(cfg, cuda_graph=not args.no_cuda_graph)
             raw = bench_raw(env, args.seconds)
             ctrl = bench_env(env, args.seconds)
             render_s = bench_render(env, args.seconds / 2)
