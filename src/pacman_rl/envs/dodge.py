@@ -82,6 +82,13 @@ def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[i
     return layout
 
 
+def _clone_tree(tree):
+    """Copies of the tensors of a nested dict (the captured step's outputs are overwritten in place)."""
+    if isinstance(tree, dict):
+        return {k: _clone_tree(v) for k, v in tree.items()}
+    return tree.clone() if isinstance(tree, torch.Tensor) else tree
+
+
 def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: torch.Tensor, dt: float,
                cfg: EnvCfg) -> tuple[torch.Tensor, torch.Tensor]:
     """SPEC §4 fall: tilt beyond ``fall_tilt``, pelvis below ``fall_height``, or below
@@ -220,7 +227,9 @@ class DodgeEnv(VecEnv):
     # ------------------------------------------------------------------ VecEnv
 
     def get_observations(self) -> TensorDict:
-        return self._obs
+        # a copy: with a captured step the buffers are overwritten by the next step, while rsl-rl
+        # keeps the observations it acted on until that step has returned
+        return self._obs.clone() if self.use_cuda_graph else self._obs
 
     def step(self, actions: torch.Tensor):
         if actions.shape != (self.num_envs, self.num_actions):
@@ -235,7 +244,8 @@ class DodgeEnv(VecEnv):
                 return self._step()
             self._capture()
         self._graph.replay()
-        return self._graph_out
+        obs, reward, done, extras = self._graph_out
+        return obs.clone(), reward.clone(), done.clone(), _clone_tree(extras)
 
     def _capture(self) -> None:
         graph = torch.cuda.CUDAGraph()
