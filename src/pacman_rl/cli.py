@@ -26,12 +26,8 @@ def _run(fn, args) -> None:
         _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
 
 
-def _not_built(issue: str, validate_config: bool = False):
+def _not_built(issue: str):
     def fn(args) -> None:
-        if validate_config:  # bad configs fail now, before anything else runs
-            from pacman_rl.config import load_config
-
-            load_config(args.config, args.set)
         raise NotImplementedError(f"not built yet: this command lands with the {issue} issue")
 
     return fn
@@ -43,7 +39,13 @@ def train_main(argv=None) -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields")
     ap.add_argument("--run-dir", default=None, help="where checkpoints, logs and exports go")
     ap.add_argument("--resume", default=None, help="checkpoint to resume from")
-    _run(_not_built("training", validate_config=True), ap.parse_args(argv))
+    def run(args) -> None:
+        from pacman_rl.rl.train import train
+
+        out = train(args.config, args.set, run_dir=args.run_dir, resume=args.resume)
+        print(f"run directory: {out}")
+
+    _run(run, ap.parse_args(argv))
 
 
 def eval_main(argv=None) -> None:

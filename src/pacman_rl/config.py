@@ -222,6 +222,44 @@ class EnvCfg:
 
 
 @dataclass
+class TrainCfg:
+    """PPO + AMP training (SPEC §8)."""
+
+    max_iterations: int = 20000
+    """PPO iterations (the paper's budget)."""
+    num_steps_per_env: int = 24
+    """Control steps per world per iteration."""
+    save_interval: int = 100
+    """Write a checkpoint (and its export) every this many iterations."""
+    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    activation: str = "elu"
+    init_noise_std: float = 1.0
+    """Initial action standard deviation of the Gaussian policy."""
+    learning_rate: float = 1e-3
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+    clip_param: float = 0.2
+    gamma: float = 0.99
+    lam: float = 0.95
+    entropy_coef: float = 0.005
+    desired_kl: float = 0.01
+    max_grad_norm: float = 1.0
+    amp: bool = True
+    """Add the AMP style reward (needs motion clips)."""
+    motion_dir: str = ""
+    """Folder of .npz reference clips; empty = the project's motions/."""
+    amp_learning_rate: float = 1e-4
+    amp_hidden_dims: tuple[int, ...] = (1024, 512)
+    amp_grad_penalty: float = 10.0
+    amp_replay_size: int = 200000
+    """Policy (s, s') pairs kept for the discriminator."""
+    amp_batch_size: int = 4096
+    amp_num_batches: int = 4
+    """Discriminator steps per PPO update."""
+
+
+@dataclass
 class Config:
     """A whole run."""
 
@@ -231,6 +269,7 @@ class Config:
     """Seed of every random stream of the run."""
     sim: SimCfg = field(default_factory=SimCfg)
     env: EnvCfg = field(default_factory=EnvCfg)
+    train: TrainCfg = field(default_factory=TrainCfg)
 
 
 # --------------------------------------------------------------------------------------------

@@ -111,7 +111,7 @@ class DodgeEnv(VecEnv):
     through ``set_throw_schedule`` / ``set_freeze_robot``, which drop the graph.
     """
 
-    def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool = True):
+    def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool = True, amp_features: bool = False):
         env = cfg.env
         self.cfg = cfg
         self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
@@ -173,6 +173,15 @@ class DodgeEnv(VecEnv):
         """(N,) the robot fell during the last step (before auto-reset)."""
         self.last_flight_end = torch.zeros_like(self.last_hit)
         """(N,) a throw's flight ended without a hit during the last step."""
+        self.amp = amp_features
+        """Add the ``amp`` observation group (features of s) and ``extras["amp_next"]`` (of s′)."""
+        if amp_features:
+            bodies = list(ix.robot_bodies)
+            names = [self.sim.mj_model.body(b).name for b in bodies]
+            self._amp_key_ids = torch.tensor([names.index(b) for b in g1.AMP_KEY_BODIES], device=dev)
+            self._amp_anchor = names.index(g1.TORSO_BODY)
+            self._robot_bodies = torch.as_tensor(ix.robot_bodies, device=dev)
+            self.amp_obs_dim = self._amp_observation().shape[-1]
         self.use_cuda_graph = cuda_graph and self.sim.device == "cuda"
         self._graph = None
         self._graph_out = None
@@ -311,6 +320,8 @@ class DodgeEnv(VecEnv):
         done = terminated | time_out
         self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done)}
+        if self.amp:
+            extras["amp_next"] = self._amp_observation()  # s′ before auto-reset
         self._reset(done)
         sim.forward()
         self.perception.update(done, self.launcher.in_flight)
@@ -472,7 +483,18 @@ class DodgeEnv(VecEnv):
         ball_vel_h = rotate_yaw_inverse(st["ball_vel_w"] - st["base_lin_vel_w"], st["yaw"])
         actor = torch.cat([proprio, self.perception.observation(ball_pos_h, ball_vel_h)], dim=-1)
         critic = torch.cat([actor, self._privileged(st, ball_pos_h, ball_vel_h)], dim=-1)
-        return TensorDict({"actor": actor, "critic": critic}, batch_size=[self.num_envs], device=self.device)
+        groups = {"actor": actor, "critic": critic}
+        if self.amp:
+            groups["amp"] = self._amp_observation()
+        return TensorDict(groups, batch_size=[self.num_envs], device=self.device)
+
+    def _amp_observation(self) -> torch.Tensor:
+        """(N, F) AMP body features of the current state (SPEC §5), as the motion clips compute them."""
+        from pacman_rl.motions.features import amp_features
+
+        b = self._robot_bodies
+        return amp_features(self.sim.xpos[:, b], self.sim.xquat[:, b], self._body_lin_vel_w(b),
+                            self.sim.cvel[:, b, :3], self._amp_key_ids, self._amp_anchor)
 
     def _privileged(self, st, ball_pos_h, ball_vel_h) -> torch.Tensor:
         """Ground truth for the critic: ball, base velocity, and every link in the pelvis frame."""

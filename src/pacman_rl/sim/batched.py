@@ -135,8 +135,9 @@ class BatchedSim:
         self.substeps = substeps
         self.index = SceneIndex.from_model(model)
         self.device = resolve_device(device)
-        self.wp_device = wp.get_device("cuda:0" if self.device == "cuda" else "cpu")
-        self.torch_device = torch.device("cuda:0" if self.device == "cuda" else "cpu")
+        name = f"cuda:{torch.cuda.current_device()}" if self.device == "cuda" else "cpu"  # torchrun sets it per rank
+        self.wp_device = wp.get_device(name)
+        self.torch_device = torch.device(name)
         self.control_dt = model.opt.timestep * substeps
         self._self_force_threshold = float(self_force_threshold)
 
