@@ -1,0 +1,102 @@
+"""Tiny training runs on the CPU: checkpoints, exports, resume, and 2-process gloo training."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from pacman_rl.config import ConfigError
+from pacman_rl.deploy.export import load_policy
+from pacman_rl.rl.train import train
+
+TINY = ["device=cpu", "env.num_envs=8", "train.num_steps_per_env=4", "train.save_interval=1",
+        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp_batch_size=64",
+        "train.amp_hidden_dims=[64,32]"]
+
+
+def _amp():
+    """AMP needs the committed motion clips; fall back to plain PPO where none exist yet."""
+    motions = Path(__file__).resolve().parents[1] / "motions"
+    return "train.amp=true" if any(motions.glob("*.npz")) else "train.amp=false"
+
+
+@pytest.fixture(scope="module")
+def state_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("state_run")
+    train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=2"], run_dir=str(out))
+    return out
+
+
+def test_run_writes_checkpoints_and_exports(state_run):
+    for name in ("model_0.pt", "model_1.pt", "latest.pt", "export/policy.pt", "export/policy.json",
+                 "export/model_1/policy.pt"):
+        assert (state_run / name).is_file(), name
+    assert not list(state_run.glob("*.tmp"))
+    meta = json.loads((state_run / "export" / "policy.json").read_text())
+    assert meta["perception"] == "state" and meta["obs_dim"] == 390 and meta["joint_names"][0] == "left_hip_pitch_joint"
+    assert meta["layout"]["joint_pos"] == {"start": 6 * 4 + 3 * 4, "frames": 4, "dim": 29}
+    ckpt = torch.load(state_run / "latest.pt", weights_only=False)
+    assert ckpt["iter"] == 1 and "optimizer_state_dict" in ckpt
+
+
+def test_export_reproduces_the_training_policy(state_run):
+    from pacman_rl.envs.dodge import DodgeEnv
+    from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
+    from pacman_rl.config import load_config
+
+    cfg = load_config("link_cbf_state.yaml", [*TINY, "train.amp=false"])
+    env = DodgeEnv(cfg)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, None, env.dt), log_dir=None, device="cpu", cfg=cfg)
+    runner.load(str(state_run / "latest.pt"), load_cfg={"actor": True})
+    module, meta = load_policy(state_run / "export")
+    obs = env.get_observations()
+    with torch.no_grad():
+        expect = runner.alg.get_policy()(obs)  # deterministic mean action
+        got = module(obs["actor"])
+    assert got.shape == (8, 29)
+    assert torch.equal(got, expect)
+
+
+def test_resume_continues_iterations_and_optimiser(state_run, tmp_path):
+    run = tmp_path / "resumed"
+    shutil.copytree(state_run, run)
+    train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=3"], run_dir=str(run),
+          resume=str(run / "latest.pt"))
+    ckpt = torch.load(run / "latest.pt", weights_only=False)
+    assert ckpt["iter"] == 2 and (run / "model_2.pt").is_file()
+    before = torch.load(state_run / "latest.pt", weights_only=False)
+    assert ckpt["optimizer_state_dict"]["state"][0]["step"] > before["optimizer_state_dict"]["state"][0]["step"]
+
+
+def test_camera_config_trains(tmp_path):
+    train("none_fixedcam.yaml", [*TINY, _amp(), "train.max_iterations=1"], run_dir=str(tmp_path))
+    meta = json.loads((tmp_path / "export" / "policy.json").read_text())
+    assert meta["obs_dim"] == 960 and meta["frame_offsets"] == [0, 3, 8, 18]
+    module, _ = load_policy(tmp_path / "export")
+    assert module(torch.zeros(2, 960)).shape == (2, 29)
+
+
+def test_bad_training_input(tmp_path):
+    with pytest.raises(ConfigError, match="evaluation-only"):
+        train("joint_cbf_state.yaml", [*TINY, "env.barrier=joint_cbf_filter"], run_dir=str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        train("none_state.yaml", TINY, run_dir=str(tmp_path), resume=str(tmp_path / "nope.pt"))
+
+
+def test_two_processes_with_gloo(tmp_path):
+    """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes alone."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
+           shutil.which("pacman-train"), "--config", "none_state.yaml", "--run-dir", str(tmp_path / "run"),
+           "--set", *TINY, _amp(), "train.max_iterations=1", "env.num_envs=4"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "run" / "latest.pt").is_file()
+    assert len(list((tmp_path / "run").glob("events.out.tfevents*"))) == 1  # only rank 0 logs
