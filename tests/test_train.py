@@ -100,3 +100,18 @@ def test_two_processes_with_gloo(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "run" / "latest.pt").is_file()
     assert len(list((tmp_path / "run").glob("events.out.tfevents*"))) == 1  # only rank 0 logs
+
+
+def test_walk_policy_trains_on_commands(tmp_path):
+    """configs/walk.yaml: proprioception only (384 inputs) with non-zero commands."""
+    from pacman_rl.config import load_config
+    from pacman_rl.envs.walk import WalkEnv
+
+    env = WalkEnv(load_config("walk.yaml", ["device=cpu", "env.num_envs=64"]))
+    assert env.get_observations()["actor"].shape == (64, 384)
+    cmd = env.layout["command"]
+    assert env.get_observations()["actor"][:, cmd.start : cmd.stop].abs().sum() > 0
+    assert (env.commands == 0).all(-1).float().mean() < 0.5
+    train("walk.yaml", [*TINY, "train.max_iterations=1"], run_dir=str(tmp_path))
+    meta = json.loads((tmp_path / "export" / "policy.json").read_text())
+    assert meta["perception"] == "none" and meta["obs_dim"] == 384

@@ -186,6 +186,28 @@ class RewardCfg:
 
 
 @dataclass
+class WalkCfg:
+    """Velocity-command tracking for the walk policy (deployment regime's go-to controller)."""
+
+    lin_vel_x: Range = (-0.5, 1.0)
+    """Forward command range, m/s."""
+    lin_vel_y: Range = (-0.5, 0.5)
+    """Lateral command range, m/s."""
+    ang_vel_z: Range = (-1.0, 1.0)
+    """Yaw-rate command range, rad/s."""
+    resample_time: Range = (3.0, 8.0)
+    """A new command is drawn after this long, s."""
+    still_fraction: float = 0.15
+    """Share of commands that are zero (stand still)."""
+    tracking_sigma: float = 0.25
+    """Length scale of the tracking rewards ((m/s)² and (rad/s)²)."""
+    track_lin_vel: float = 1.0
+    """Weight of exp(−‖v*_xy − v_xy‖²/σ)."""
+    track_ang_vel: float = 0.5
+    """Weight of exp(−(ω*_z − ω_z)²/σ)."""
+
+
+@dataclass
 class EnvCfg:
     """The dodge environment (SPEC §4, §5)."""
 
@@ -193,8 +215,10 @@ class EnvCfg:
     """Parallel worlds."""
     episode_length_s: float = 20.0
     """Episode time-out, s."""
-    perception: Literal["state", "fixed_camera", "gimbal"] = "state"
-    """What the actor sees of the ball: ground-truth state, or the masked depth camera."""
+    task: Literal["dodge", "walk"] = "dodge"
+    """dodge: DodgeEnv; walk: WalkEnv (velocity-command locomotion for the deployment regime)."""
+    perception: Literal["state", "fixed_camera", "gimbal", "none"] = "state"
+    """What the actor sees of the ball: ground-truth state, the masked depth camera, or nothing (walk)."""
     barrier: Literal["none", "link_cbf", "joint_cbf", "joint_cbf_filter"] = "none"
     """Barrier mode: none; link_cbf (Link-CBF reward); joint_cbf (Joint-CBF shaping, the policy's
     target is executed); joint_cbf_filter (EVALUATION ONLY: executes the Joint-CBF projection
@@ -219,6 +243,7 @@ class EnvCfg:
     camera: PerceptionCfg = field(default_factory=PerceptionCfg)
     barriers: BarrierCfg = field(default_factory=BarrierCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
+    walk: WalkCfg = field(default_factory=WalkCfg)
 
 
 @dataclass

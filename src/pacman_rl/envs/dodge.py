@@ -77,7 +77,7 @@ def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[i
             offset += dim
     elif perception in ("fixed_camera", "gimbal"):
         layout["depth"] = Slot(offset, len(frame_offsets), FRAME_SIZE)
-    else:
+    elif perception != "none":
         raise ValueError(f"env.perception: unknown mode {perception!r}")
     return layout
 

@@ -172,7 +172,8 @@ def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_po
 
 
 class Perception:
-    """The perception part of the actor observation for ``env.perception`` ∈ {state, fixed_camera, gimbal}."""
+    """The perception part of the actor observation for ``env.perception`` ∈ {state, fixed_camera,
+    gimbal, none} (none: proprioception only, for the walk policy)."""
 
     def __init__(self, cfg: EnvCfg, sim_cfg: SimCfg, sim: BatchedSim, gen: torch.Generator):
         self.mode = cfg.perception
@@ -200,6 +201,8 @@ class Perception:
     @property
     def dim(self) -> int:
         """Size of the perception part of the actor vector."""
+        if self.mode == "none":
+            return 0
         return len(self.cfg.frame_offsets) * FRAME_SIZE if self.uses_camera else 6
 
     def gimbal_angle(self) -> torch.Tensor:
@@ -230,4 +233,6 @@ class Perception:
         """(N, dim): the oracle's ball state in the heading frame, or the stacked depth frames."""
         if self.uses_camera:
             return self.stack.stacked()
+        if self.mode == "none":
+            return ball_pos_h[:, :0]
         return torch.cat([ball_pos_h, ball_vel_h], dim=-1)

@@ -113,6 +113,7 @@ def _device_for_rank(cfg: Config) -> Config:
 def train(config: str, overrides: list[str], run_dir: str | None = None, resume: str | None = None) -> Path:
     """Train and return the run directory."""
     from pacman_rl.envs.dodge import DodgeEnv
+    from pacman_rl.envs.walk import WalkEnv
 
     cfg = load_config(config, overrides)
     if cfg.env.barrier == "joint_cbf_filter":
@@ -122,7 +123,7 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
         raise FileNotFoundError(f"checkpoint not found: {resume}")
     cfg = _device_for_rank(cfg)
     rank = int(os.getenv("RANK", "0"))
-    env = DodgeEnv(cfg, amp_features=cfg.train.amp)
+    env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, amp_features=cfg.train.amp)
     device = str(env.device)
     if device == "cuda:0" and torch.cuda.current_device() != 0:
         device = f"cuda:{torch.cuda.current_device()}"
