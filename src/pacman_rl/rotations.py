@@ -1,4 +1,4 @@
-"""Batched rotation helpers on torch tensors (quaternions are w x y z, MuJoCo's order)."""
+"""Batched rotation and rigid-body helpers on torch tensors (quaternions are w x y z, MuJoCo's order)."""
 
 from __future__ import annotations
 
@@ -49,3 +49,9 @@ def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
 def matrix_to_6d(r: torch.Tensor) -> torch.Tensor:
     """(…, 3, 3) → (…, 6): the first two columns, the continuous 6-D rotation representation."""
     return torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)
+
+
+def velocity_at(cvel: torch.Tensor, point_w: torch.Tensor, com_w: torch.Tensor) -> torch.Tensor:
+    """World linear velocity (…, 3) of a body-fixed point from MuJoCo's com-based ``cvel`` (…, 6:
+    angular, linear at ``com_w``, the subtree com of the body's root): v = v_com + ω × (p − com)."""
+    return cvel[..., 3:] + torch.cross(cvel[..., :3], point_w - com_w, dim=-1)

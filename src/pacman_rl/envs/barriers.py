@@ -34,6 +34,7 @@ import torch
 import warp as wp
 
 from pacman_rl.config import BarrierCfg
+from pacman_rl.rotations import velocity_at
 from pacman_rl.sim.scene import ROBOT_COLLISION_GROUP, SceneIndex
 
 # ---------------------------------------------------------------------------- defaults
@@ -275,7 +276,7 @@ def link_points(table: LinkTable, frames: RobotFrames) -> tuple[torch.Tensor, to
     rot_b = frames.body_rot_w[:, table.body]  # (N, P, 3, 3)
     pos = pos_b + (rot_b @ table.local_pos.unsqueeze(-1)).squeeze(-1)  # (N, P, 3)
     cvel = frames.body_vel_w[:, table.body]  # (N, P, 6)
-    vel = cvel[..., 3:] + torch.cross(cvel[..., :3], pos - frames.root_com_w.unsqueeze(1), dim=-1)
+    vel = velocity_at(cvel, pos, frames.root_com_w.unsqueeze(1))
     return pos, vel
 
 

@@ -27,7 +27,7 @@ from pacman_rl.envs.launcher import Launcher
 from pacman_rl.envs.perception import FRAME_SIZE, Perception
 from pacman_rl.robot import g1
 from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_to_matrix, rotate_inverse,
-                                 rotate_yaw_inverse, yaw_of, yaw_quat)
+                                 rotate_yaw_inverse, velocity_at, yaw_of, yaw_quat)
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import BALL_PARK, build_model
 
@@ -229,9 +229,8 @@ class DodgeEnv(VecEnv):
 
     def _body_lin_vel_w(self, bodies: torch.Tensor) -> torch.Tensor:
         """World linear velocity of body origins (N, B, 3) from com-based ``cvel``."""
-        cvel = self.sim.cvel[:, bodies]  # (N, B, 6) rot:lin at the robot's subtree com
         com = self.sim.subtree_com[:, self.sim.index.root_body].unsqueeze(1)
-        return cvel[..., 3:] + torch.cross(cvel[..., :3], self.sim.xpos[:, bodies] - com, dim=-1)
+        return velocity_at(self.sim.cvel[:, bodies], self.sim.xpos[:, bodies], com)  # (N, B, 3)
 
     # ------------------------------------------------------------------ VecEnv
 
