@@ -57,8 +57,22 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--num-envs", type=int, default=None)
-    ap.add_argument("--out", default=None)
-    _run(_not_built("benchmark"), ap.parse_args(argv))
+    ap.add_argument("--out", default=None, help="write throws.json and result.json here")
+    ap.add_argument("--perception", default=None, choices=["state", "fixed_camera", "gimbal"],
+                    help="observation to feed (default: the policy.json's, or state)")
+    ap.add_argument("--barrier-filter", action="store_true",
+                    help="execute the Joint-CBF projection of the policy's targets (+filter)")
+
+    def run(args) -> None:
+        if args.grid is not None:
+            raise NotImplementedError("--grid: not built yet")
+        from pacman_rl.eval.benchmark import evaluate
+
+        result = evaluate(args.policy, args.throws, args.seed, args.regime, args.device, args.num_envs,
+                          args.out, args.perception, args.barrier_filter)
+        print(result.summary())
+
+    _run(run, ap.parse_args(argv))
 
 
 def play_main(argv=None) -> None:

@@ -1,0 +1,72 @@
+"""pacman-eval: determinism, the statue band, falls are not successes, bad policies fail in one line."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from pacman_rl import cli
+from pacman_rl.config import load_config
+from pacman_rl.deploy.export import policy_metadata
+from pacman_rl.envs.dodge import actor_layout
+from pacman_rl.eval.benchmark import Result, evaluate, wilson_interval
+from pacman_rl.robot import g1
+
+
+def test_wilson_interval_matches_the_closed_form():
+    lo, hi = wilson_interval(4, 100)
+    assert (round(100 * lo, 1), round(100 * hi, 1)) == (1.6, 9.8)  # SPEC's example line
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+    assert Result("x", "reset", [True] * 96 + [False] * 4, [False] * 100).summary() == \
+        "success 4/100 = 4.0% [1.6, 9.8] falls 0"
+
+
+def test_statue_is_deterministic_and_in_the_floor_band(capsys):
+    a = evaluate("statue", throws_n=20, seed=0, device="cpu")
+    b = evaluate("statue", throws_n=20, seed=0, device="cpu")
+    assert a.hits == b.hits and a.falls == b.falls
+    assert 0 <= a.successes <= 3  # 0–15 % of 20
+    print(a.summary())
+
+
+class _Crouch(torch.nn.Module):
+    """Always commands a deep squat: knees and hips bent far beyond the default stand."""
+
+    def __init__(self, obs_dim: int):
+        super().__init__()
+        action = torch.zeros(29)
+        for name, a in (("hip_pitch", -4.0), ("knee", 5.0), ("ankle_pitch", -2.0)):
+            for side in ("left", "right"):
+                action[g1.JOINT_NAMES.index(f"{side}_{name}_joint")] = a
+        self.register_buffer("action", action)
+        self.obs_dim = obs_dim
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.action.expand(obs.shape[0], 29) + 0.0 * obs[:, :1]
+
+
+def _export(module, tmp_path, perception="state"):
+    cfg = load_config("base.yaml", [f"env.perception={perception}"])
+    layout = actor_layout(4, perception)
+    dim = max(s.stop for s in layout.values())
+    torch.jit.script(module).save(str(tmp_path / "policy.pt"))
+    (tmp_path / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, dim, 0)))
+    return tmp_path / "policy.pt"
+
+
+def test_a_deep_crouch_is_a_fall_not_a_success(tmp_path):
+    path = _export(_Crouch(390), tmp_path)
+    result = evaluate(str(path), throws_n=4, seed=1, device="cpu")
+    assert sum(result.falls) + sum(result.hits) == 4 and sum(result.falls) >= 1
+    assert result.successes == 0
+
+
+def test_wrong_sized_policy_fails_in_one_line(tmp_path, capsys):
+    path = _export(torch.nn.Sequential(torch.nn.Linear(100, 29)), tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        cli.eval_main(["--policy", str(path), "--throws", "2", "--device", "cpu"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "390" in err and err.startswith("error: policy")
