@@ -70,3 +70,27 @@ def test_wrong_sized_policy_fails_in_one_line(tmp_path, capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "390" in err and err.startswith("error: policy")
+
+
+class _Zero(torch.nn.Module):
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(obs.shape[0], 29) + 0.0 * obs[:, :1]
+
+
+def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
+    from pacman_rl.eval.benchmark import run_grid
+
+    for name, barrier in (("none_state", "none"), ("joint_cbf_state", "joint_cbf")):
+        export = tmp_path / "runs" / name / "20260101-000000" / "export"
+        export.mkdir(parents=True)
+        cfg = load_config(f"{name}.yaml")
+        layout = actor_layout(4, "state")
+        torch.jit.script(_Zero()).save(str(export / "policy.pt"))
+        (export / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, 390, 0)))
+    rows = run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu")
+    assert {(r["barrier"], r["perception"]) for r in rows} == {("none", "state"), ("joint_cbf", "state"),
+                                                                ("joint_cbf_filter", "state")}
+    for name in ("results.csv", "results.md", "success_vs_observability.png", "throws.json"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    md = (tmp_path / "out" / "results.md").read_text()
+    assert "| reset | state |" in md and "/ 98 (" in md

@@ -64,9 +64,13 @@ def eval_main(argv=None) -> None:
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
 
     def run(args) -> None:
+        from pacman_rl.eval.benchmark import evaluate, run_grid
+
         if args.grid is not None:
-            raise NotImplementedError("--grid: not built yet")
-        from pacman_rl.eval.benchmark import evaluate
+            run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
+                     regimes=(args.regime,))
+            print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
+            return
 
         result = evaluate(args.policy, args.throws, args.seed, args.regime, args.device, args.num_envs,
                           args.out, args.perception, args.barrier_filter)

@@ -179,3 +179,117 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
         tmp.write_text(json.dumps(payload, indent=1))
         tmp.replace(out_dir / "result.json")
     return result
+
+
+# ---------------------------------------------------------------------------- the grid
+
+PAPER = {  # SPEC §10, success % (fall % was 0 everywhere)
+    ("reset", "state"): (98, 88, 96, 99), ("reset", "fixed_camera"): (86, 90, 83, 97),
+    ("reset", "gimbal"): (96, 95, 91, 97), ("deployment", "state"): (96, 93, 95, 98),
+    ("deployment", "fixed_camera"): (86, 89, 76, 90), ("deployment", "gimbal"): (92, 94, 90, 95),
+}
+BARRIER_COLUMNS = ("none", "link_cbf", "joint_cbf", "joint_cbf_filter")
+PERCEPTIONS = ("state", "fixed_camera", "gimbal")
+
+
+def find_cells(runs_dir: str | Path) -> dict[tuple[str, str], Path]:
+    """Latest export of every (barrier, perception) training cell under ``runs_dir``."""
+    cells: dict[tuple[str, str], tuple[float, Path]] = {}
+    for meta_path in Path(runs_dir).rglob("export/policy.json"):
+        meta = json.loads(meta_path.read_text())
+        key = (meta.get("barrier", "none"), meta.get("perception", "state"))
+        mtime = meta_path.stat().st_mtime
+        if key[1] in PERCEPTIONS and (key not in cells or mtime > cells[key][0]):
+            cells[key] = (mtime, meta_path.with_name("policy.pt"))
+    if not cells:
+        raise FileNotFoundError(f"no exported policies (export/policy.json) under {runs_dir}")
+    return {k: v[1] for k, v in cells.items()}
+
+
+def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
+             num_envs: int | None = None, regimes=("reset",)) -> list[dict]:
+    """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    throws = seeded_throws(throws_n, seed)
+    (out / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
+    rows = []
+    for (barrier, perception), path in sorted(find_cells(runs_dir).items()):
+        variants = [(barrier, False)] + ([("joint_cbf_filter", True)] if barrier == "joint_cbf" else [])
+        for column, use_filter in variants:
+            for regime in regimes:
+                if regime != "reset":
+                    raise NotImplementedError("deployment regime: not built yet")
+                policy = PolicyAdapter(str(path), perception, use_filter)
+                res = run_reset_regime(policy, throws, device, num_envs, seed)
+                lo, hi = wilson_interval(res.successes, res.n)
+                rows.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
+                                 successes=res.successes, throws=res.n, falls=sum(res.falls),
+                                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
+                                 fall_pct=100 * sum(res.falls) / res.n))
+                print(f"{regime:10s} {perception:12s} {column:16s} {res.summary()}", flush=True)
+    _write_csv(rows, out / "results.csv")
+    (out / "results.md").write_text(results_markdown(rows, throws_n, seed))
+    plot_success_vs_observability(rows, out / "success_vs_observability.png")
+    return rows
+
+
+def _write_csv(rows: list[dict], path: Path) -> None:
+    import csv
+
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
+    """The paper's table layout: ours (95 % interval) | paper | difference, per cell."""
+    by = {(r["regime"], r["perception"], r["barrier"]): r for r in rows}
+    lines = [f"Success % over {throws_n} seeded throws (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ).",
+             "", "| regime | perception | " + " | ".join(BARRIER_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(BARRIER_COLUMNS)]
+    for (regime, perception), paper in PAPER.items():
+        cells = []
+        for column, ref in zip(BARRIER_COLUMNS, paper):
+            r = by.get((regime, perception, column))
+            if r is None:
+                cells.append(f"— / {ref}")
+            else:
+                cells.append(f"{r['success_pct']:.0f} [{r['ci_low']:.0f}, {r['ci_high']:.0f}] / {ref} "
+                             f"({r['success_pct'] - ref:+.0f})")
+        lines.append(f"| {regime} | {perception} | " + " | ".join(cells) + " |")
+    falls = [r for r in rows if r["falls"]]
+    lines += ["", f"Falls: {sum(r['falls'] for r in rows)} over all cells"
+              + (" (" + ", ".join(f"{r['perception']}/{r['barrier']}: {r['falls']}" for r in falls) + ")" if falls else "")]
+    return "\n".join(lines) + "\n"
+
+
+def plot_success_vs_observability(rows: list[dict], path: Path) -> None:
+    """Success per barrier mode across state / gimbal / fixed camera (deployment where measured, else reset)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = ("state", "gimbal", "fixed_camera")
+    regime = "deployment" if any(r["regime"] == "deployment" for r in rows) else "reset"
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
+    for column in BARRIER_COLUMNS:
+        pts = [(i, r) for i, p in enumerate(order) for r in rows
+               if r["regime"] == regime and r["perception"] == p and r["barrier"] == column]
+        if not pts:
+            continue
+        xs = [i for i, _ in pts]
+        ys = [r["success_pct"] for _, r in pts]
+        err = [[r["success_pct"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_pct"] for _, r in pts]]
+        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=column)
+    ax.set_xticks(range(len(order)), ["state oracle", "gimbal", "fixed camera"])
+    ax.set_ylabel(f"{regime} success %")
+    ax.set_xlabel("observability →  less")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
