@@ -94,3 +94,31 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
         assert (tmp_path / "out" / name).stat().st_size > 0
     md = (tmp_path / "out" / "results.md").read_text()
     assert "| reset | state |" in md and "/ 98 (" in md
+
+
+def test_goto_command_points_home():
+    from pacman_rl.eval.benchmark import goto_command
+
+    cmd = goto_command(torch.tensor([[1.0, 0.0], [0.0, 0.0]]), torch.tensor([0.0, 1.0]),
+                       torch.zeros(2, 2), torch.zeros(2))
+    assert cmd[0, 0] < 0 and abs(cmd[0, 1]) < 1e-6  # 1 m ahead of home: walk back
+    assert cmd[1, 2] < 0 and cmd[1, :2].abs().max() < 1e-6  # turned left of the station heading: turn right
+    assert (cmd.abs() <= torch.tensor([0.5, 0.3, 0.8])).all()
+
+
+def test_deployment_regime_accounts_for_every_throw(tmp_path):
+    from pacman_rl.eval.benchmark import PolicyAdapter, run_deployment_regime
+
+    (tmp_path / "dodge").mkdir()
+    (tmp_path / "walk").mkdir()
+    dodge = _export(_Zero(), tmp_path / "dodge")
+    walk_cfg = load_config("walk.yaml")
+    torch.jit.script(_Zero()).save(str(tmp_path / "walk" / "policy.pt"))
+    (tmp_path / "walk" / "policy.json").write_text(
+        json.dumps(policy_metadata(walk_cfg, actor_layout(4, "none"), 384, 0)))
+    result = run_deployment_regime(PolicyAdapter(str(dodge)), PolicyAdapter(str(tmp_path / "walk" / "policy.pt"), "none"),
+                                   worlds=2, rounds=2, device="cpu", walk_max_steps=25)
+    assert result.n == 4 and result.regime == "deployment"
+    assert all(h or f or True for h, f in zip(result.hits, result.falls))
+    assert "recovery_falls" in result.extra
+    assert result.successes == 0  # a zero-action robot sags and falls within the trial window

@@ -60,6 +60,8 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="write throws.json and result.json here")
     ap.add_argument("--perception", default=None, choices=["state", "fixed_camera", "gimbal"],
                     help="observation to feed (default: the policy.json's, or state)")
+    ap.add_argument("--walk-policy", default=None, help="deployment regime: export of configs/walk.yaml")
+    ap.add_argument("--rounds", type=int, default=12, help="deployment regime: throws per world")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
 
@@ -73,7 +75,7 @@ def eval_main(argv=None) -> None:
             return
 
         result = evaluate(args.policy, args.throws, args.seed, args.regime, args.device, args.num_envs,
-                          args.out, args.perception, args.barrier_filter)
+                          args.out, args.perception, args.barrier_filter, args.walk_policy, args.rounds)
         print(result.summary())
 
     _run(run, ap.parse_args(argv))

@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from pacman_rl.config import Config, EnvCfg
 from pacman_rl.envs import rewards as R
 from pacman_rl.envs import barriers as B
-from pacman_rl.envs.launcher import Launcher
+from pacman_rl.envs.launcher import Launcher, launch_state
 from pacman_rl.envs.perception import FRAME_SIZE, Perception
 from pacman_rl.robot import g1
 from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_to_matrix, rotate_inverse,
@@ -125,6 +125,8 @@ class DodgeEnv(VecEnv):
         self.physics_dt = cfg.sim.timestep
         self.max_episode_length = int(round(env.episode_length_s / self.dt))
         self.freeze_robot = freeze_robot
+        self.terminate_on_hit = True
+        """A hit ends the episode (training, reset regime); the deployment regime plays on."""
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         if max(env.throws.radius) > self.sim.geom_size[0, self.sim.index.ball_geom, 0].item() + 1e-6:
             raise ValueError(f"env.throws.radius: upper bound {env.throws.radius[1]} exceeds the "
@@ -272,6 +274,21 @@ class DodgeEnv(VecEnv):
         self.freeze_robot = freeze
         self.drop_graph()
 
+    def launch(self, mask: torch.Tensor, throws) -> None:
+        """Fire ``throws`` (one per world, fields (N, …)) now in the worlds of ``mask`` (host-driven
+        protocols such as the deployment regime; call between steps)."""
+        st = self._state()
+        pos_w, vel_w, aim_w = launch_state(throws, st["pelvis_pos_w"][:, :2], st["yaw"], None, self.physics_dt)
+        self._write_ball(mask, pos_w, vel_w, throws.radius, torch.zeros_like(mask))
+        lau = self.launcher
+        lau.in_flight |= mask
+        lau.flight_elapsed.masked_fill_(mask, 0.0)
+        lau.aim_w.copy_(torch.where(mask.unsqueeze(-1), aim_w, lau.aim_w))
+        lau.flight_time.copy_(torch.where(mask, throws.flight_time, lau.flight_time))
+        lau.up.copy_(torch.where(mask, throws.up, lau.up))
+        lau.throws_fired += mask.long()
+        self.sim.forward()
+
     def set_throw_schedule(self, throws, delays: torch.Tensor) -> None:
         """Replay ``throws`` (fields (N, K, …)) after ``delays`` (N, K) s; see ``Launcher.set_schedule``."""
         self.launcher.set_schedule(throws, delays)
@@ -307,7 +324,7 @@ class DodgeEnv(VecEnv):
                                          self.collapse_time, self.dt, self.cfg.env)
         self.collapse_time.copy_(collapse_time)
         nan = ~(torch.isfinite(sim.qpos).all(-1) & torch.isfinite(sim.qvel).all(-1))
-        terminated = (hit | fall) & ~nan
+        terminated = ((hit & self.terminate_on_hit) | fall) & ~nan
         time_out = (self.episode_length_buf >= self.max_episode_length) | nan
 
         reward = self._rewards(st, in_flight, fall)

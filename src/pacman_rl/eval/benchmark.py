@@ -160,14 +160,131 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
     return Result(policy.spec, "reset", hits, falls)
 
 
+WALK_MAX_STEPS = 250
+"""Deployment regime: at most 5 s of walking back to the station between throws."""
+SETTLE_DEPLOY_STEPS = 50
+"""Deployment regime: 1 s of standing under the dodge policy before each throw."""
+BLEND_STEPS = 25
+"""Walk ↔ dodge switch: joint targets blended linearly over 0.5 s."""
+HOME_TOLERANCE = (0.15, 0.15, 0.2)
+"""Home when within this position error (m), heading error (rad) and speed (m/s)."""
+
+
+def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,
+                 gain: float = 1.0, heading_gain: float = 1.5, limits=(0.5, 0.3, 0.8)) -> torch.Tensor:
+    """(N, 3) body-frame twist (vx, vy, ωz) toward the station: proportional on position and heading."""
+    err = home_xy - pos_xy
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    ex, ey = c * err[:, 0] + s * err[:, 1], -s * err[:, 0] + c * err[:, 1]
+    dyaw = torch.atan2(torch.sin(home_yaw - yaw), torch.cos(home_yaw - yaw))
+    cmd = torch.stack([gain * ex, gain * ey, heading_gain * dyaw], dim=-1)
+    lim = torch.tensor(limits, device=cmd.device)
+    return torch.maximum(torch.minimum(cmd, lim), -lim)
+
+
+def deployment_throws(worlds: int, rounds: int, seed: int) -> Throws:
+    """(worlds, rounds) throws alternating UP and DOWN, from ``seed``."""
+    from pacman_rl.config import ThrowCfg
+    from pacman_rl.envs.launcher import sample_frontal
+
+    gen = torch.Generator().manual_seed(seed)
+    n = worlds * ((rounds + 1) // 2)
+    up = sample_frontal(n, ThrowCfg(up_fraction=1.0), gen)
+    down = sample_frontal(n, ThrowCfg(up_fraction=0.0), gen)
+    k = torch.arange(worlds * rounds).reshape(worlds, rounds)
+    half = (k // 2).clamp(max=n - 1)
+    pick = lambda a, b: torch.where((k % 2 == 0).reshape(*k.shape, *([1] * (a.dim() - 1))), a[half], b[half])  # noqa: E731
+    from dataclasses import fields as dc_fields
+
+    return Throws(**{f.name: pick(getattr(up, f.name), getattr(down, f.name)) for f in dc_fields(Throws)})
+
+
+def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int, rounds: int = 12,
+                          device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS) -> Result:
+    """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN; between throws
+    the walk policy, commanded by a go-to controller, returns the robot to its station and heading
+    (at most 5 s), then 1 s of standing under the dodge policy, the throw, the 120-step trial. The
+    walk ↔ dodge switch blends joint targets over 0.5 s. A hit does not end the episode; a fall
+    respawns the robot at its station. Trial outcomes per throw; falls outside trials counted apart."""
+    from pacman_rl.envs.dodge import DodgeEnv
+
+    cfg = eval_config(dodge, worlds, device, seed)
+    cfg.env.throws.standing_fraction = 1.0  # no timer throws: the protocol fires them
+    cfg.env.episode_length_s = 1e6
+    env = DodgeEnv(cfg, cuda_graph=False)
+    env.terminate_on_hit = False
+    dodge.check_input(env.num_actor_obs)
+    walk.check_input(384)
+    dev, n = env.device, worlds
+    plan = deployment_throws(worlds, rounds, seed).to(dev)
+    WALK, SETTLE, TRIAL, DONE = 0, 1, 2, 3
+    phase = torch.full((n,), SETTLE, device=dev)  # the first throw starts from a clean stand
+    timer = torch.zeros(n, dtype=torch.long, device=dev)
+    blend = torch.ones(n, device=dev)  # weight of the dodge policy
+    round_ = torch.zeros(n, dtype=torch.long, device=dev)
+    hit_log = torch.zeros(n, rounds, dtype=torch.bool, device=dev)
+    fall_log = torch.zeros_like(hit_log)
+    recovery_falls = torch.zeros(n, dtype=torch.long, device=dev)
+    home_xy, home_yaw = env.home_xy.clone(), torch.zeros(n, device=dev)
+    rows = torch.arange(n, device=dev)
+    obs = env.get_observations()["actor"]
+    max_steps = rounds * (walk_max_steps + SETTLE_DEPLOY_STEPS + TRIAL_STEPS) + 10
+    for _ in range(max_steps):
+        if (phase == DONE).all():
+            break
+        st = env._state()
+        env.commands.copy_(torch.where((phase == WALK).unsqueeze(-1),
+                                       goto_command(st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw),
+                                       torch.zeros_like(env.commands)))
+        a_dodge, a_walk = dodge(obs), walk(obs[:, :384])
+        target = (phase == SETTLE) | (phase == TRIAL)
+        blend = (blend + torch.where(target, 1.0, -1.0) / BLEND_STEPS).clamp(0.0, 1.0)
+        actions = blend.unsqueeze(-1) * a_dodge + (1 - blend.unsqueeze(-1)) * a_walk
+        obs_td, _, done, _ = env.step(actions)
+        obs = obs_td["actor"]
+        timer += 1
+        k = round_.clamp(max=rounds - 1)
+        in_trial = phase == TRIAL
+        hit_log[rows, k] |= in_trial & env.last_hit
+        fall_log[rows, k] |= in_trial & env.last_fall
+        recovery_falls += (~in_trial & (phase != DONE) & env.last_fall).long()
+        # transitions
+        st = env._state()
+        speed = st["base_lin_vel_w"][:, :2].norm(dim=-1)
+        dpos = (st["pelvis_pos_w"][:, :2] - home_xy).norm(dim=-1)
+        dyaw = torch.atan2(torch.sin(st["yaw"] - home_yaw), torch.cos(st["yaw"] - home_yaw)).abs()
+        home = (dpos < HOME_TOLERANCE[0]) & (dyaw < HOME_TOLERANCE[1]) & (speed < HOME_TOLERANCE[2])
+        walk_over = (phase == WALK) & (home | (timer >= walk_max_steps))
+        settle_over = (phase == SETTLE) & (timer >= SETTLE_DEPLOY_STEPS)
+        trial_over = in_trial & ((timer >= TRIAL_STEPS) | fall_log[rows, k])
+        if settle_over.any():
+            env.launch(settle_over, plan.index((rows, k)))
+        round_ += trial_over.long()
+        finished = trial_over & (round_ >= rounds)
+        new_phase = torch.where(walk_over, SETTLE, phase)
+        new_phase = torch.where(settle_over, TRIAL, new_phase)
+        new_phase = torch.where(trial_over, WALK, new_phase)
+        new_phase = torch.where(finished, DONE, new_phase)
+        new_phase = torch.where(done & (new_phase == WALK), SETTLE, new_phase)  # respawned at the station
+        timer = torch.where(new_phase != phase, torch.zeros_like(timer), timer)
+        phase = new_phase
+    hits = hit_log.flatten().cpu().tolist()
+    falls = (fall_log & ~hit_log).flatten().cpu().tolist()
+    return Result(dodge.spec, "deployment", hits, falls, extra={"recovery_falls": int(recovery_falls.sum())})
+
+
 def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str = "reset", device: str = "auto",
              num_envs: int | None = None, out: str | None = None, perception: str | None = None,
-             barrier_filter: bool = False) -> Result:
-    if regime != "reset":
-        raise NotImplementedError("--regime deployment: not built yet (needs the walk policy's go-to controller)")
+             barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12) -> Result:
     policy = PolicyAdapter(policy_spec, perception, barrier_filter)
     throws = seeded_throws(throws_n, seed)
-    result = run_reset_regime(policy, throws, device, num_envs, seed)
+    if regime == "deployment":
+        if walk_policy is None:
+            raise ValueError("--regime deployment needs --walk-policy (an export of configs/walk.yaml)")
+        worlds = max(1, throws_n // rounds)
+        result = run_deployment_regime(policy, PolicyAdapter(walk_policy, "none"), worlds, rounds, device, seed)
+    else:
+        result = run_reset_regime(policy, throws, device, num_envs, seed)
     if out:
         out_dir = Path(out)
         out_dir.mkdir(parents=True, exist_ok=True)
