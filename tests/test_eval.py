@@ -119,6 +119,5 @@ def test_deployment_regime_accounts_for_every_throw(tmp_path):
     result = run_deployment_regime(PolicyAdapter(str(dodge)), PolicyAdapter(str(tmp_path / "walk" / "policy.pt"), "none"),
                                    worlds=2, rounds=2, device="cpu", walk_max_steps=25)
     assert result.n == 4 and result.regime == "deployment"
-    assert all(h or f or True for h, f in zip(result.hits, result.falls))
     assert "recovery_falls" in result.extra
     assert result.successes == 0  # a zero-action robot sags and falls within the trial window
