@@ -87,7 +87,9 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
         layout = actor_layout(4, "state")
         torch.jit.script(_Zero()).save(str(export / "policy.pt"))
         (export / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, 390, 0)))
-    rows = run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu")
+    with pytest.raises(FileNotFoundError, match="no walk policy export"):
+        run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu")
+    rows = run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu", regimes=("reset",))
     assert {(r["barrier"], r["perception"]) for r in rows} == {("none", "state"), ("joint_cbf", "state"),
                                                                 ("joint_cbf_filter", "state")}
     for name in ("results.csv", "results.md", "success_vs_observability.png", "throws.json"):

@@ -323,9 +323,22 @@ def find_cells(runs_dir: str | Path) -> dict[tuple[str, str], Path]:
     return {k: v[1] for k, v in cells.items()}
 
 
+def find_walk_policy(runs_dir: str | Path) -> Path | None:
+    """Latest export of a walk policy (perception ``none``) under ``runs_dir``."""
+    found = [(p.stat().st_mtime, p) for p in Path(runs_dir).rglob("export/policy.json")
+             if json.loads(p.read_text()).get("perception") == "none"]
+    return max(found)[1].with_name("policy.pt") if found else None
+
+
 def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
-             num_envs: int | None = None, regimes=("reset",)) -> list[dict]:
-    """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot."""
+             num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12) -> list[dict]:
+    """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
+
+    The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml)."""
+    walk_path = find_walk_policy(runs_dir)
+    if "deployment" in regimes and walk_path is None:
+        raise FileNotFoundError(f"no walk policy export (perception 'none') under {runs_dir}: train "
+                                "configs/walk.yaml, or evaluate the reset regime only (--regime reset)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     throws = seeded_throws(throws_n, seed)
@@ -335,10 +348,12 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
         variants = [(barrier, False)] + ([("joint_cbf_filter", True)] if barrier == "joint_cbf" else [])
         for column, use_filter in variants:
             for regime in regimes:
-                if regime != "reset":
-                    raise NotImplementedError("deployment regime: not built yet")
                 policy = PolicyAdapter(str(path), perception, use_filter)
-                res = run_reset_regime(policy, throws, device, num_envs, seed)
+                if regime == "deployment":
+                    res = run_deployment_regime(policy, PolicyAdapter(str(walk_path), "none"),
+                                                max(1, throws_n // rounds), rounds, device, seed)
+                else:
+                    res = run_reset_regime(policy, throws, device, num_envs, seed)
                 lo, hi = wilson_interval(res.successes, res.n)
                 rows.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
                                  successes=res.successes, throws=res.n, falls=sum(res.falls),
