@@ -123,3 +123,13 @@ def test_deployment_regime_accounts_for_every_throw(tmp_path):
     assert result.n == 4 and result.regime == "deployment"
     assert "recovery_falls" in result.extra
     assert result.successes == 0  # a zero-action robot sags and falls within the trial window
+
+
+def test_trace_plot_and_rerun_recording(tmp_path):
+    result = evaluate("statue", throws_n=3, seed=2, device="cpu", out=str(tmp_path),
+                      record=str(tmp_path / "rec.rrd"), record_throws=1)
+    assert result.n == 3
+    for name in ("barrier_trace.png", "rec.rrd", "result.json", "throws.json"):
+        assert (tmp_path / name).stat().st_size > 0
+    saved = json.loads((tmp_path / "result.json").read_text())
+    assert saved["hits"] == result.hits and saved["summary"] == result.summary()

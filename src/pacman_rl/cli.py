@@ -63,6 +63,8 @@ def eval_main(argv=None) -> None:
                     help="observation to feed (default: the policy.json's, or state)")
     ap.add_argument("--walk-policy", default=None, help="deployment regime: export of configs/walk.yaml")
     ap.add_argument("--rounds", type=int, default=12, help="deployment regime: throws per world")
+    ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun recording of the first throws")
+    ap.add_argument("--record-throws", type=int, default=4, help="how many throws --record keeps")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
 
@@ -77,7 +79,8 @@ def eval_main(argv=None) -> None:
             return
 
         result = evaluate(args.policy, args.throws, args.seed, args.regime, args.device, args.num_envs,
-                          args.out, args.perception, args.barrier_filter, args.walk_policy, args.rounds)
+                          args.out, args.perception, args.barrier_filter, args.walk_policy, args.rounds,
+                          args.record, args.record_throws)
         print(result.summary())
 
     _run(run, ap.parse_args(argv))

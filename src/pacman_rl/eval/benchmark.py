@@ -275,7 +275,8 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
 
 def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str = "reset", device: str = "auto",
              num_envs: int | None = None, out: str | None = None, perception: str | None = None,
-             barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12) -> Result:
+             barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12,
+             record: str | None = None, record_throws: int = 4) -> Result:
     policy = PolicyAdapter(policy_spec, perception, barrier_filter)
     throws = seeded_throws(throws_n, seed)
     if regime == "deployment":
@@ -284,7 +285,20 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
         worlds = max(1, throws_n // rounds)
         result = run_deployment_regime(policy, PolicyAdapter(walk_policy, "none"), worlds, rounds, device, seed)
     else:
-        result = run_reset_regime(policy, throws, device, num_envs, seed)
+        from pacman_rl.viz.record import ClearanceTrace, RerunRecorder, chain
+
+        trace = ClearanceTrace() if out else None
+        recorder = None
+        if record:
+            from pacman_rl.sim.scene import build_model
+
+            recorder = RerunRecorder(record, list(range(min(record_throws, throws_n))),
+                                     build_model(gimbal=policy.perception == "gimbal"))
+        result = run_reset_regime(policy, throws, device, num_envs, seed, on_step=chain(trace, recorder))
+        if trace is not None:
+            Path(out).mkdir(parents=True, exist_ok=True)
+            trace.plot(Path(out) / "barrier_trace.png", result.hits[: len(trace.rows[0])], 0.02,
+                       f"{policy_spec}: min clearance per throw (red: hit)")
     if out:
         out_dir = Path(out)
         out_dir.mkdir(parents=True, exist_ok=True)

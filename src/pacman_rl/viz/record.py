@@ -1,0 +1,134 @@
+"""Looking at benchmark throws: a rerun recording (robot meshes, ball, depth, barrier, outcome) and the
+per-throw barrier trace plot (minimum clearance over time, hits marked).
+
+Owns only presentation: it reads env state through ``observe(env, step)`` callbacks and writes
+files; it never changes the simulation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+
+from pacman_rl.envs import barriers as B
+from pacman_rl.sim.scene import ROBOT_COLLISION_GROUP
+
+
+def min_clearance(env) -> torch.Tensor:
+    """(N,) linear clearance between the ball and the closest link sphere, m (negative: touching)."""
+    pos, vel = B.link_points(env.link_table, env._frames)
+    st = env._state()
+    h, _ = B.link_clearance(st["ball_pos_w"], st["ball_vel_w"], env.sim.ball_radius, pos, vel, env.link_table.radius)
+    return h.min(dim=-1).values + env.link_table.margin  # clearance to the collision geoms themselves
+
+
+class ClearanceTrace:
+    """``on_step`` callback for ``run_reset_regime``: records the minimum clearance while a ball flies."""
+
+    def __init__(self):
+        self.rows: list[np.ndarray] = []
+        self.flying: list[np.ndarray] = []
+
+    def __call__(self, env, step: int) -> None:
+        self.rows.append(min_clearance(env).cpu().numpy())
+        self.flying.append(env.launcher.in_flight.cpu().numpy().copy())  # .numpy() of a CPU tensor aliases it
+
+    def plot(self, path: Path, hits: list[bool], dt: float, title: str = "") -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        h = np.stack(self.rows, 1)  # (N, T)
+        fly = np.stack(self.flying, 1)
+        fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+        for i in range(h.shape[0]):
+            t = np.flatnonzero(fly[i])
+            if t.size == 0:
+                continue
+            t = t[: np.argmax(np.diff(t) > 1) + 1] if np.any(np.diff(t) > 1) else t  # the first flight only
+            ax.plot((t - t[0]) * dt, h[i, t], color="tab:red" if hits[i] else "tab:blue", lw=0.8, alpha=0.7)
+            if hits[i]:
+                k = t[np.argmin(h[i, t])]
+                ax.plot((k - t[0]) * dt, h[i, k], "x", color="tab:red", ms=5)
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_xlabel("time since launch, s")
+        ax.set_ylabel("min clearance ball–robot, m")
+        ax.set_ylim(-0.1, 1.5)
+        ax.set_title(title or "per-throw barrier trace (red: hit)", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(path)
+        plt.close(fig)
+
+
+class RerunRecorder:
+    """``on_step`` callback writing a rerun recording of selected worlds (throws)."""
+
+    def __init__(self, path: str | Path, worlds: list[int], model: mujoco.MjModel):
+        import rerun as rr
+
+        self.rr = rr
+        self.worlds = worlds
+        self.model = model
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        rr.init("pacman_eval")
+        rr.save(str(path))
+        self._meshes_logged = False
+
+    def _log_meshes(self, env) -> None:
+        """Robot collision capsules as meshes (trimesh), one entity per body, in body frames."""
+        import trimesh
+
+        rr, m = self.rr, self.model
+        for w in self.worlds:
+            for g in range(m.ngeom):
+                if m.geom_group[g] != ROBOT_COLLISION_GROUP:
+                    continue
+                r, half = float(m.geom_size[g, 0]), float(m.geom_size[g, 1])
+                if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                    mesh = trimesh.creation.capsule(height=2 * half, radius=r, count=[8, 8])
+                else:
+                    mesh = trimesh.creation.icosphere(subdivisions=1, radius=r)
+                mat = np.eye(4)
+                rot = np.zeros(9)
+                mujoco.mju_quat2Mat(rot, m.geom_quat[g])
+                mat[:3, :3], mat[:3, 3] = rot.reshape(3, 3), m.geom_pos[g]
+                mesh.apply_transform(mat)
+                body = m.body(int(m.geom_bodyid[g])).name
+                rr.log(f"world{w}/robot/{body}/geom{g}", rr.Mesh3D(vertex_positions=mesh.vertices,
+                                                                  triangle_indices=mesh.faces), static=True)
+        self._meshes_logged = True
+
+    def __call__(self, env, step: int) -> None:
+        rr = self.rr
+        if not self._meshes_logged:
+            self._log_meshes(env)
+        rr.set_time("step", sequence=step)
+        xpos, xquat = env.sim.xpos.cpu().numpy(), env.sim.xquat.cpu().numpy()
+        clearance = min_clearance(env).cpu().numpy()
+        st = env._state()
+        ball = st["ball_pos_w"].cpu().numpy()
+        radius = env.sim.ball_radius.cpu().numpy()
+        for w in self.worlds:
+            for b in env.sim.index.robot_bodies:
+                q = xquat[w, b]
+                rr.log(f"world{w}/robot/{self.model.body(int(b)).name}",
+                       rr.Transform3D(translation=xpos[w, b], quaternion=[q[1], q[2], q[3], q[0]]))
+            rr.log(f"world{w}/ball", rr.Points3D([ball[w]], radii=[radius[w]], colors=[[255, 120, 30]]))
+            rr.log(f"world{w}/min_clearance", rr.Scalars(float(clearance[w])))
+            if env.perception.uses_camera:
+                rr.log(f"world{w}/depth", rr.DepthImage(env.perception.frame_m[w].cpu().numpy(), meter=1.0))
+            if bool(env.last_hit[w]):
+                rr.log(f"world{w}/outcome", rr.TextLog("hit"))
+            if bool(env.last_fall[w]):
+                rr.log(f"world{w}/outcome", rr.TextLog("fall"))
+
+
+def chain(*callbacks):
+    """One ``on_step`` callback calling several."""
+    live = [c for c in callbacks if c is not None]
+    return (lambda env, step: [c(env, step) for c in live]) if live else None
+
