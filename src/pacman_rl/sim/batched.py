@@ -222,8 +222,15 @@ class BatchedSim:
                 return
             torch_stream = torch.cuda.current_stream()
             if self._recorded_by_torch:
-                with wp.ScopedStream(wp.stream_from_torch(torch_stream)):
-                    fn()
+                # tell warp the stream is being captured (by torch), so that mjwarp's device-side loops
+                # become conditional graph nodes instead of host-synchronising loops
+                stream = wp.stream_from_torch(torch_stream)
+                with wp.ScopedStream(stream):
+                    wp.capture_begin(stream=stream, external=True)
+                    try:
+                        fn()
+                    finally:
+                        wp.capture_end(stream=stream)
                 return
             # warp cannot capture on torch's legacy default stream: run on warp's stream, fenced by events
             warp_stream = wp.get_stream()
