@@ -128,7 +128,7 @@ def main(argv=None) -> None:
         for mode, barrier in cells:
             cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}",
                                             f"env.perception={mode}", f"env.barrier={barrier}", *args.set])
-            env = DodgeEnv(cfg, cuda_graph=not args.no_cuda_graph)
+            env = DodgeEnv(cfg, cuda_graph=False if args.no_cuda_graph else None)
             raw = bench_raw(env, args.seconds)
             ctrl = bench_env(env, args.seconds)
             render_s = bench_render(env, args.seconds / 2)

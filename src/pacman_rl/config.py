@@ -45,6 +45,8 @@ class SimCfg:
     """Constraint rows allocated per world (pyramidal contacts take 4 rows each with condim 3)."""
     self_collision: bool = True
     """Robot collision geoms collide with each other (needed for the self-collision penalty)."""
+    cuda_graph: bool = True
+    """On CUDA, capture the whole control step (torch work and warp kernels) as one CUDA graph."""
     ball_mass: float = 0.136
     """Foam dodgeball mass, kg, whatever its radius."""
     camera_fovy: float = 54.0

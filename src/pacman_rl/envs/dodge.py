@@ -111,7 +111,8 @@ class DodgeEnv(VecEnv):
     through ``set_throw_schedule`` / ``set_freeze_robot``, which drop the graph.
     """
 
-    def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool = True, amp_features: bool = False):
+    def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool | None = None,
+                 amp_features: bool = False):
         env = cfg.env
         self.cfg = cfg
         self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
@@ -184,7 +185,7 @@ class DodgeEnv(VecEnv):
             self._amp_anchor = names.index(g1.TORSO_BODY)
             self._robot_bodies = torch.as_tensor(ix.robot_bodies, device=dev)
             self.amp_obs_dim = self._amp_observation().shape[-1]
-        self.use_cuda_graph = cuda_graph and self.sim.device == "cuda"
+        self.use_cuda_graph = (cfg.sim.cuda_graph if cuda_graph is None else cuda_graph) and self.sim.device == "cuda"
         self._graph = None
         self._graph_out = None
         self._eager_steps = 0
