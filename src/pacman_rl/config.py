@@ -45,8 +45,9 @@ class SimCfg:
     """Constraint rows allocated per world (pyramidal contacts take 4 rows each with condim 3)."""
     self_collision: bool = True
     """Robot collision geoms collide with each other (needed for the self-collision penalty)."""
-    cuda_graph: bool = True
-    """On CUDA, capture the whole control step (torch work and warp kernels) as one CUDA graph."""
+    cuda_graph: bool = False
+    """On CUDA, capture the whole control step (torch work and warp kernels) as one CUDA graph.
+    Off by default: not yet verified on a GPU (the physics substeps are always one warp graph)."""
     ball_mass: float = 0.136
     """Foam dodgeball mass, kg, whatever its radius."""
     camera_fovy: float = 54.0
