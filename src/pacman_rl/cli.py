@@ -92,4 +92,28 @@ def play_main(argv=None) -> None:
     ap.add_argument("--walk-policy", default=None)
     ap.add_argument("--backend", default="mujoco", choices=["mujoco", "unitree"])
     ap.add_argument("--seconds", type=float, default=10.0)
-    _run(_not_built("deploy"), ap.parse_args(argv))
+    ap.add_argument("--throws", type=int, default=3, help="mujoco backend: seeded throws, one every --every s")
+    ap.add_argument("--every", type=float, default=3.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-realtime", action="store_true", help="run as fast as possible (timing still measured)")
+    ap.add_argument("--dry-run", action="store_true", help="unitree backend: validate packets, send nothing")
+
+    def run(args) -> None:
+        from pacman_rl.deploy.loop import DeployLoop
+        from pacman_rl.envs.launcher import seeded_throws
+
+        if args.backend == "mujoco":
+            from pacman_rl.deploy.mujoco_backend import MujocoBackend
+
+            backend = MujocoBackend()
+        else:
+            from pacman_rl.deploy.export import load_policy
+            from pacman_rl.deploy.unitree import G1LowLevel
+
+            backend = G1LowLevel(load_policy(args.policy)[1], dry_run=args.dry_run)
+        loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime)
+        times = [1.0 + args.every * k for k in range(args.throws)] if args.backend == "mujoco" else []
+        stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
+        print(stats.summary())
+
+    _run(run, ap.parse_args(argv))
