@@ -97,6 +97,7 @@ def play_main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-realtime", action="store_true", help="run as fast as possible (timing still measured)")
     ap.add_argument("--dry-run", action="store_true", help="unitree backend: validate packets, send nothing")
+    ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun log of targets, depth, mode, gates")
 
     def run(args) -> None:
         from pacman_rl.deploy.loop import DeployLoop
@@ -111,7 +112,12 @@ def play_main(argv=None) -> None:
             from pacman_rl.deploy.unitree import G1LowLevel
 
             backend = G1LowLevel(load_policy(args.policy)[1], dry_run=args.dry_run)
-        loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime)
+        recorder = None
+        if args.record:
+            from pacman_rl.viz.record import LoopRecorder
+
+            recorder = LoopRecorder(args.record)
+        loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder)
         times = [1.0 + args.every * k for k in range(args.throws)] if args.backend == "mujoco" else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary())

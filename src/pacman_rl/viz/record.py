@@ -132,3 +132,28 @@ def chain(*callbacks):
     live = [c for c in callbacks if c is not None]
     return (lambda env, step: [c(env, step) for c in live]) if live else None
 
+
+
+class LoopRecorder:
+    """``recorder`` of ``DeployLoop``: joint targets, depth frame, mode and gate decisions in rerun."""
+
+    def __init__(self, path: str | Path):
+        import rerun as rr
+
+        self.rr = rr
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        rr.init("pacman_play")
+        rr.save(str(path))
+        self.step = 0
+
+    def __call__(self, loop, obs, q_target, frame) -> None:
+        rr = self.rr
+        rr.set_time("step", sequence=self.step)
+        self.step += 1
+        rr.log("targets", rr.Scalars(np.asarray(q_target, dtype=np.float64)))  # 29 series, policy joint order
+        rr.log("mode", rr.TextLog(f"{loop.mode} (dodge weight {loop.blend:.2f})"))
+        if frame is not None:
+            rr.log("depth", rr.DepthImage(np.asarray(frame, dtype=np.float32), meter=1.0))
+        if loop.last_report is not None:
+            rep = loop.last_report
+            rr.log("gate", rr.TextLog(f"{'accept' if rep.accepted else 'reject'}: {rep.reason}"))
