@@ -45,7 +45,7 @@ def main(argv=None) -> None:
     env = DodgeEnv(cfg, freeze_robot=True)
     throws = seeded_throws(n, args.seed, cfg.env.throws)
     env.set_throw_schedule(throws.index(torch.arange(n).unsqueeze(1)), torch.full((n, 1), 0.1))
-    env._reset(torch.ones(n, dtype=torch.bool))
+    env.reset_all()
     slot = env.layout["depth"]
     rec = None
     if args.rrd is not None:

@@ -190,11 +190,7 @@ class DodgeEnv(VecEnv):
         self._graph_out = None
         self._eager_steps = 0
         self._actions_in = torch.zeros(n, self.num_actions, **f32)
-        everyone = torch.ones(n, dtype=torch.bool, device=dev)
-        self._reset(everyone)
-        self.sim.forward()
-        self.perception.update(everyone, self.launcher.in_flight)
-        self._obs = self._observations(everyone)
+        self.reset_all()
 
     # ------------------------------------------------------------------ layout
 
@@ -274,6 +270,15 @@ class DodgeEnv(VecEnv):
     def set_freeze_robot(self, freeze: bool) -> None:
         self.freeze_robot = freeze
         self.drop_graph()
+
+    def reset_all(self) -> TensorDict:
+        """Start a new episode in every world (e.g. after ``set_throw_schedule``); returns the observations."""
+        everyone = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._reset(everyone)
+        self.sim.forward()
+        self.perception.update(everyone, self.launcher.in_flight)
+        self._obs = self._observations(everyone)
+        return self.get_observations()
 
     def launch(self, mask: torch.Tensor, throws) -> None:
         """Fire ``throws`` (one per world, fields (N, …)) now in the worlds of ``mask`` (host-driven

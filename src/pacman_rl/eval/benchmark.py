@@ -135,11 +135,7 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
             policy.check_input(env.num_actor_obs)
         part = throws.index(idx.unsqueeze(1))
         env.set_throw_schedule(part, torch.full((len(idx), 1), SETTLE_STEPS * env.dt))
-        everyone = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
-        env._reset(everyone)
-        env.sim.forward()
-        env.perception.update(everyone, env.launcher.in_flight)
-        obs = env._observations(everyone)["actor"]
+        obs = env.reset_all()["actor"]
         hit = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
         fell = torch.zeros_like(hit)
         launched_at = torch.full((env.num_envs,), -1, device=env.device)
