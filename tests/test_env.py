@@ -13,7 +13,6 @@ from pacman_rl.envs.launcher import seeded_throws
 from pacman_rl.robot import g1
 from pacman_rl.rotations import yaw_quat
 
-ALL = None
 
 
 @pytest.fixture(scope="module")

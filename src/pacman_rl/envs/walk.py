@@ -10,7 +10,6 @@ from __future__ import annotations
 import torch
 
 from pacman_rl.config import Config
-from pacman_rl.envs import rewards as R
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.rotations import rotate_inverse
 
