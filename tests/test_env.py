@@ -14,7 +14,6 @@ from pacman_rl.robot import g1
 from pacman_rl.rotations import yaw_quat
 
 
-
 @pytest.fixture(scope="module")
 def env():
     return DodgeEnv(cpu_config(2), freeze_robot=True)
