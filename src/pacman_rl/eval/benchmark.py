@@ -403,7 +403,8 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
         lines.append(f"| {regime} | {perception} | " + " | ".join(cells) + " |")
     falls = [r for r in rows if r["falls"]]
     lines += ["", f"Falls: {sum(r['falls'] for r in rows)} over all cells"
-              + (" (" + ", ".join(f"{r['perception']}/{r['barrier']}: {r['falls']}" for r in falls) + ")" if falls else "")]
+              + (" (" + ", ".join(f"{r['regime']} {r['perception']}/{r['barrier']}: {r['falls']}" for r in falls) + ")"
+                 if falls else "")]
     return "\n".join(lines) + "\n"
 
 
