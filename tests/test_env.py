@@ -42,20 +42,22 @@ def test_actor_layout_offsets():
     assert (gimbal["depth"].start, gimbal["depth"].stop) == (388, 964)
 
 
-def _qpos_set(addr, delta):
+def _nudge(field: str, addr: int, delta: float):
+    """A mutation adding ``delta`` to world 0's ``sim.<field>[addr]`` (qpos or qvel)."""
     def mutate(env):
-        q = env.sim.qpos.clone()
-        q[0, addr] += delta
-        env.sim.qpos.copy_(q)
+        view = getattr(env.sim, field)
+        x = view.clone()
+        x[0, addr] += delta
+        view.copy_(x)
     return mutate
+
+
+def _qpos_set(addr, delta):
+    return _nudge("qpos", addr, delta)
 
 
 def _qvel_set(addr, delta):
-    def mutate(env):
-        v = env.sim.qvel.clone()
-        v[0, addr] += delta
-        env.sim.qvel.copy_(v)
-    return mutate
+    return _nudge("qvel", addr, delta)
 
 
 def _tilt(env):
