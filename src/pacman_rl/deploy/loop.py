@@ -19,6 +19,7 @@ from pacman_rl.deploy.backend import RobotBackend, RobotState
 from pacman_rl.deploy.export import load_policy
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
+from pacman_rl.rotations import projected_gravity, yaw_of
 
 BLEND_S = 0.5
 """Walk ↔ dodge target blend, s."""
@@ -31,13 +32,13 @@ PASSED_S = 0.5
 
 
 def projected_gravity_np(quat: np.ndarray) -> np.ndarray:
-    w, x, y, z = quat
-    return np.array([2 * (w * y - x * z), -2 * (y * z + w * x), -(1 - 2 * (x * x + y * y))])
+    """Gravity direction in the pelvis frame for one (4,) w x y z quaternion (the training formula)."""
+    return projected_gravity(torch.as_tensor(quat, dtype=torch.float64)).numpy()
 
 
 def yaw_np(quat: np.ndarray) -> float:
-    w, x, y, z = quat
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    """Heading of one (4,) w x y z quaternion, rad (the training formula)."""
+    return float(yaw_of(torch.as_tensor(quat, dtype=torch.float64)))
 
 
 @dataclass
