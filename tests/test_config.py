@@ -29,8 +29,9 @@ def test_every_grid_cell_has_a_config():
 
 def test_overrides_apply_with_types():
     cfg = load_config("none_state.yaml", ["device=cpu", "env.num_envs=8", "env.throws.radius=[0.08, 0.1]",
-                                          "env.rewards.fall=-100"])
+                                          "env.rewards.fall=-100", "train.max_minutes=1e-6"])
     assert cfg.device == "cpu" and cfg.env.num_envs == 8
+    assert cfg.train.max_minutes == 1e-6  # YAML reads "1e-6" as a string; a float field accepts it
     assert cfg.env.throws.radius == (0.08, 0.1)
     assert cfg.env.rewards.fall == -100.0
 
@@ -38,6 +39,7 @@ def test_overrides_apply_with_types():
 @pytest.mark.parametrize("override, words", [
     ("env.num_envz=8", "unknown key 'env.num_envz'"),
     ("env.num_envs=many", "env.num_envs: expected int"),
+    ("train.max_minutes=soon", "train.max_minutes: expected float"),
     ("env.perception=lidar", "env.perception: expected one of state|fixed_camera|gimbal"),
     ("env.throws.radius=0.1", "env.throws.radius: expected a pair"),
     ("sim.self_collision=3", "sim.self_collision: expected bool"),

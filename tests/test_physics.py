@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 import torch
 
 from pacman_rl.robot import g1
@@ -26,15 +27,21 @@ def _targets(steps: int, worlds: int) -> np.ndarray:
     return g1.DEFAULT_JOINT_POS + amp * np.sin(2 * np.pi * freq * t[None, :, None])  # (W, T, 29)
 
 
-def test_same_targets_same_trajectories(model, index):
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                 reason="needs a CUDA device"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_same_targets_same_trajectories(model, index, device):
+    """On CUDA this also checks the warp-graph path: the first step captures, later steps replay."""
     steps, worlds = 25, 2  # 0.5 s at 50 Hz, two different target sequences
     targets = _targets(steps, worlds)
-    sim = BatchedSim(model, worlds, "cpu")
+    sim = BatchedSim(model, worlds, device)
     warp_q, warp_root = [], []
     for k in range(steps):
-        sim.step(torch.tensor(targets[:, k], dtype=torch.float32))
-        warp_q.append(sim.qpos[:, index.joint_qpos].numpy().copy())
-        warp_root.append(sim.qpos[:, :3].numpy().copy())
+        sim.step(torch.tensor(targets[:, k], dtype=torch.float32, device=sim.torch_device))
+        warp_q.append(sim.qpos[:, index.joint_qpos].cpu().numpy().copy())
+        warp_root.append(sim.qpos[:, :3].cpu().numpy().copy())
     warp_q, warp_root = np.stack(warp_q, 1), np.stack(warp_root, 1)
 
     for w in range(worlds):

@@ -65,10 +65,11 @@ def test_export_reproduces_the_training_policy(state_run):
 
 
 def test_resume_continues_iterations_and_optimiser(state_run, tmp_path):
+    """Resume, under a wall-clock budget that is spent after the first iteration (not the 1000)."""
     run = tmp_path / "resumed"
     shutil.copytree(state_run, run)
-    train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=3"], run_dir=str(run),
-          resume=str(run / "latest.pt"))
+    train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=1000", "train.max_minutes=1e-6"],
+          run_dir=str(run), resume=str(run / "latest.pt"))
     ckpt = torch.load(run / "latest.pt", weights_only=False)
     assert ckpt["iter"] == 2 and (run / "model_2.pt").is_file()
     before = torch.load(state_run / "latest.pt", weights_only=False)

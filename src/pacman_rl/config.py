@@ -255,6 +255,10 @@ class TrainCfg:
 
     max_iterations: int = 20000
     """PPO iterations (the paper's budget)."""
+    max_minutes: float = 0.0
+    """Wall-clock budget of one ``pacman-train`` invocation, counted from its start (env build and
+    kernel compilation included): stop and save after the iteration that crosses it (every process
+    stops at the same iteration); 0 = no limit, ``max_iterations`` alone decides."""
     num_steps_per_env: int = 24
     """Control steps per world per iteration."""
     save_interval: int = 100
@@ -395,6 +399,11 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
             raise bad
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads "1e-6" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                raise bad from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad
         return float(value)

@@ -62,11 +62,20 @@ def rsl_rl_config(cfg: Config, amp_obs_dim: int | None, control_dt: float) -> di
     }
 
 
-class PacmanRunner(OnPolicyRunner):
-    """``OnPolicyRunner`` with atomic checkpoints, ``latest.pt``, exports, and gloo on the CPU."""
+class _BudgetSpent(Exception):
+    """Raised after an iteration's logging once ``train.max_minutes`` has passed."""
 
-    def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, cfg: Config):
+
+class PacmanRunner(OnPolicyRunner):
+    """``OnPolicyRunner`` with atomic checkpoints, ``latest.pt``, exports, a wall-clock budget, and
+    gloo on the CPU."""
+
+    def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, cfg: Config,
+                 started: float | None = None):
+        """``started``: ``time.monotonic()`` at which ``train.max_minutes`` began (default: now)."""
         self.pacman_cfg = cfg
+        budget_s = 60.0 * cfg.train.max_minutes
+        self.deadline = (time.monotonic() if started is None else started) + budget_s if budget_s > 0 else None
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
 
     def _configure_multi_gpu(self) -> None:
@@ -81,6 +90,32 @@ class PacmanRunner(OnPolicyRunner):
                 torch.distributed.init_process_group(backend="gloo", rank=self.gpu_global_rank, world_size=world)
             return
         super()._configure_multi_gpu()
+
+    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        if self.deadline is None:
+            return super().learn(num_learning_iterations, init_at_random_ep_len)
+        deadline = self.deadline
+        log = self.logger.log
+
+        def log_then_check(**kwargs):
+            log(**kwargs)
+            spent = torch.tensor([float(time.monotonic() >= deadline)], device=self.device)
+            if self.is_distributed:  # every rank stops at the same iteration
+                torch.distributed.all_reduce(spent, op=torch.distributed.ReduceOp.MAX)
+            if spent.item():
+                raise _BudgetSpent
+
+        self.logger.log = log_then_check
+        try:
+            super().learn(num_learning_iterations, init_at_random_ep_len)
+        except _BudgetSpent:
+            if self.logger.writer is not None:
+                self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
+                self.logger.stop_logging_writer()
+            print(f"train.max_minutes={self.pacman_cfg.train.max_minutes:g} reached after iteration "
+                  f"{self.current_learning_iteration}", flush=True)
+        finally:
+            self.logger.log = log
 
     def save(self, path: str, infos: dict | None = None) -> None:
         saved = self.alg.save()
@@ -112,6 +147,7 @@ def _device_for_rank(cfg: Config) -> Config:
 
 def train(config: str, overrides: list[str], run_dir: str | None = None, resume: str | None = None) -> Path:
     """Train and return the run directory."""
+    started = time.monotonic()  # train.max_minutes covers building the env and compiling kernels too
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.envs.walk import WalkEnv
 

@@ -12,6 +12,7 @@ State read after ``step()``: ``qpos``/``qvel`` are the integrated state; body po
 from __future__ import annotations
 
 import contextlib
+import warnings
 
 import mujoco
 import mujoco_warp as mjw
@@ -235,14 +236,26 @@ class BatchedSim:
             # warp cannot capture on torch's legacy default stream: run on warp's stream, fenced by events
             warp_stream = wp.get_stream()
             warp_stream.wait_stream(wp.stream_from_torch(torch_stream))
-            graph = self._graphs.get(key)
-            if graph is None:
+            if key not in self._graphs:
+                fn()  # this call's work, which also compiles and loads every kernel
+                self._graphs[key] = self._capture(key, fn)  # recorded, not run
+            elif self._graphs[key] is None:
                 fn()
-                with wp.ScopedCapture() as capture:
-                    fn()
-                graph = self._graphs[key] = capture.graph
-            wp.capture_launch(graph)
+            else:
+                wp.capture_launch(self._graphs[key])
             torch_stream.wait_stream(torch.cuda.ExternalStream(warp_stream.cuda_stream))
+
+    @staticmethod
+    def _capture(key: str, fn):
+        """Warp graph of ``fn``'s launches, or None (run eagerly from then on) where capture fails."""
+        try:
+            with wp.ScopedCapture() as capture:
+                fn()
+            return capture.graph
+        except Exception as err:  # noqa: BLE001 - any capture failure: fall back to eager launches
+            warnings.warn(f"warp graph capture of '{key}' failed ({type(err).__name__}: {err}); "
+                          "running it eagerly", RuntimeWarning, stacklevel=3)
+            return None
 
     @contextlib.contextmanager
     def recorded_by_torch(self):
