@@ -18,7 +18,8 @@ configs=${*:-none_state link_cbf_state joint_cbf_state none_fixedcam link_cbf_fi
 none_gimbal link_cbf_gimbal joint_cbf_gimbal walk}
 py=${PYTHON:-python3}
 if command -v nvidia-cuda-mps-control >/dev/null 2>&1; then
-  if nvidia-cuda-mps-control -d && $py -c "import torch; torch.zeros(1, device='cuda')" 2>/dev/null; then
+  nvidia-cuda-mps-control -d 2>/dev/null  # fails harmlessly where a daemon already runs
+  if pgrep -f nvidia-cuda-mps-control >/dev/null && $py -c "import torch; torch.zeros(1, device='cuda')" 2>/dev/null; then
     echo "CUDA MPS on"
   else
     echo quit | nvidia-cuda-mps-control 2>/dev/null; echo "CUDA MPS unavailable: runs take turns on the GPU"

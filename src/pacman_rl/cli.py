@@ -26,13 +26,6 @@ def _run(fn, args) -> None:
         _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
 
 
-def _not_built(issue: str):
-    def fn(args) -> None:
-        raise NotImplementedError(f"not built yet: this command lands with the {issue} issue")
-
-    return fn
-
-
 def train_main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO + AMP.")
     ap.add_argument("--config", required=True, help="YAML path, or a bare name in the project's configs/")
@@ -43,9 +36,24 @@ def train_main(argv=None) -> None:
         from pacman_rl.rl.train import train
 
         out = train(args.config, args.set, run_dir=args.run_dir, resume=args.resume)
-        print(f"run directory: {out}")
+        print(f"run directory: {out}", flush=True)
 
     _run(run, ap.parse_args(argv))
+    _exit_if_cuda()
+
+
+def _exit_if_cuda() -> None:
+    """End a finished CUDA process without interpreter teardown. On the H200 every finished
+    training process (checkpoint, export and tensorboard log already closed) hung in teardown
+    until killed; everything worth keeping is on disk, so skip the finalizers."""
+    import os
+
+    import torch
+
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 def eval_main(argv=None) -> None:

@@ -160,10 +160,14 @@ def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_po
     """Oracle aim (N,): gimbal pitch that puts the ball on the optical axis's elevation.
 
     Elevation of the ball seen from the camera mount in the torso frame, minus the fixed 20° mount
-    pitch, clamped to ± gimbal_range; 0 (nominal) where no ball is in flight.
+    pitch, clamped to ± gimbal_range; 0 (nominal) where no ball is in flight. ``mount_t``: the
+    mount position in the torso frame already on the device (the env passes it, so a captured
+    step makes no host copy).
     """
     rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
-    mount = torso_pos_w + rot @ torso_pos_w.new_tensor(CAMERA_MOUNT_POS)
+    if mount_t is None:
+        mount_t = torso_pos_w.new_tensor(CAMERA_MOUNT_POS)  # a host copy: not inside a CUDA graph
+    mount = torso_pos_w + rot @ mount_t
     rel_t = (rot.transpose(-1, -2) @ (ball_pos_w - mount).unsqueeze(-1)).squeeze(-1)
     elevation = torch.atan2(rel_t[:, 2], rel_t[:, 0])
     limit = math.radians(sim_cfg.gimbal_range)

@@ -226,7 +226,9 @@ class BatchedSim:
                 # tell warp the stream is being captured (by torch), so that mjwarp's device-side loops
                 # become conditional graph nodes instead of host-synchronising loops
                 stream = wp.stream_from_torch(torch_stream)
-                with wp.ScopedStream(stream):
+                # no sync on enter: a wait on warp's own (uncaptured) stream would invalidate the
+                # capture (CUDA error 905, seen on an H200)
+                with wp.ScopedStream(stream, sync_enter=False):
                     wp.capture_begin(stream=stream, external=True)
                     try:
                         fn()
