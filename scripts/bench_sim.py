@@ -8,7 +8,8 @@ oracle, so each row differs from the ``state``/``none`` row in one thing.
         --barrier link_cbf joint_cbf joint_cbf_filter
 
 Baseline: ``mujoco_warp.step`` of the very same scene and world count, ``substeps`` steps per
-launch (one CUDA graph on the GPU), no Python work between launches. Then ``DodgeEnv.step`` with
+launch (one captured warp graph: a CUDA graph on the GPU, a recorded launch stream on the CPU;
+``--eager-warp``: Python launches for both), no Python work between launches. Then ``DodgeEnv.step`` with
 random actions (throws, rewards, resets and observations included) for each perception mode.
 Printed: physics steps/s of both (a control step is ``substeps`` physics steps), control steps/s
 of the env, the ratio env / raw, and for camera modes the time of one render of every world
@@ -60,7 +61,7 @@ def bench_raw(env: DodgeEnv, seconds: float) -> float:
     with wp.ScopedDevice(sim.wp_device):
         physics()
         launch = physics
-        if sim.device == "cuda":
+        if sim.graphs:  # as the env runs it: a CUDA graph, or a recorded CPU launch stream
             with wp.ScopedCapture() as cap:
                 physics()
             launch = lambda: wp.capture_launch(cap.graph)  # noqa: E731
@@ -119,6 +120,8 @@ def main(argv=None) -> None:
     ap.add_argument("--config", default="base.yaml")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--no-cuda-graph", action="store_true", help="run DodgeEnv.step eagerly (warp graphs only)")
+    ap.add_argument("--eager-warp", action="store_true",
+                    help="launch every warp kernel from Python (no captured warp graphs), baseline and env alike")
     ap.add_argument("--out", type=Path, default=None, help="write results as JSON here")
     args = ap.parse_args(argv)
 
@@ -129,6 +132,7 @@ def main(argv=None) -> None:
             cfg = load_config(args.config, [f"device={args.device}", f"env.num_envs={n}",
                                             f"env.perception={mode}", f"env.barrier={barrier}", *args.set])
             env = DodgeEnv(cfg, cuda_graph=False if args.no_cuda_graph else None)
+            env.sim.graphs = not args.eager_warp
             raw = bench_raw(env, args.seconds)
             ctrl = bench_env(env, args.seconds)
             render_s = bench_render(env, args.seconds / 2)

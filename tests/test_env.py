@@ -225,3 +225,26 @@ def test_statue_survives_few_frontal_throws():
     survived = (outcome == 0).float().mean().item()
     print(f"statue: {int((outcome == 0).sum())}/{n} throws survived = {100 * survived:.1f} %")
     assert 0.0 <= survived <= 0.15
+
+
+@pytest.mark.parametrize("perception", ["fixed_camera", "gimbal"])
+def test_captured_warp_graphs_match_python_launches(perception):
+    """The recorded CPU launch streams (physics, refresh after resets, render) replay exactly what
+    launching every kernel from Python computes: observations, hits and resets bit for bit."""
+    cfg = cpu_config(4, f"env.perception={perception}", "env.barrier=joint_cbf", "env.throws.interval=[0.1,0.3]",
+                     "env.camera.randomize=false")
+    captured, eager = DodgeEnv(cfg), DodgeEnv(cfg)
+    eager.sim.graphs = False
+    gen = torch.Generator().manual_seed(0)
+    hits = resets = 0
+    for _ in range(40):
+        actions = 0.3 * torch.randn(4, 29, generator=gen)
+        obs_c, rew_c, done_c, _ = captured.step(actions)
+        obs_e, rew_e, done_e, _ = eager.step(actions)
+        assert torch.equal(obs_c["actor"], obs_e["actor"]) and torch.equal(obs_c["critic"], obs_e["critic"])
+        assert torch.equal(rew_c, rew_e) and torch.equal(done_c, done_e)
+        assert torch.equal(captured.last_hit, eager.last_hit)
+        hits += int(eager.last_hit.sum())
+        resets += int(done_e.sum())
+    assert set(captured.sim._graphs) >= {"step", "render"} and all(captured.sim._graphs.values())
+    assert hits > 0 and resets > 0  # the comparison covered hits and the reset path

@@ -96,6 +96,9 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
         assert (tmp_path / "out" / name).stat().st_size > 0
     md = (tmp_path / "out" / "results.md").read_text()
     assert "| reset | state |" in md and "/ 98 (" in md
+    # two worker processes: the same rows in the same order
+    assert run_grid(tmp_path / "runs", tmp_path / "out2", throws_n=3, seed=0, device="cpu", regimes=("reset",),
+                    jobs=2) == rows
 
 
 def test_goto_command_points_home():

@@ -73,6 +73,7 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--rounds", type=int, default=12, help="deployment regime: throws per world")
     ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun recording of the first throws")
     ap.add_argument("--record-throws", type=int, default=4, help="how many throws --record keeps")
+    ap.add_argument("--jobs", type=int, default=1, help="--grid: entries evaluated at once (worker processes)")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
 
@@ -82,7 +83,7 @@ def eval_main(argv=None) -> None:
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime == "both" else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
-                     regimes=regimes, rounds=args.rounds)
+                     regimes=regimes, rounds=args.rounds, jobs=args.jobs)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
 

@@ -9,6 +9,7 @@ with its Wilson interval, and the result files. The environment does the physics
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -341,10 +342,12 @@ def find_walk_policy(runs_dir: str | Path) -> Path | None:
 
 
 def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
-             num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12) -> list[dict]:
+             num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12,
+             jobs: int = 1) -> list[dict]:
     """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
 
-    The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml)."""
+    The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml).
+    ``jobs`` > 1 evaluates that many entries at once in worker processes (same rows, same order)."""
     walk_path = find_walk_policy(runs_dir)
     if "deployment" in regimes and walk_path is None:
         raise FileNotFoundError(f"no walk policy export (perception 'none') under {runs_dir}: train "
@@ -353,27 +356,51 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     out.mkdir(parents=True, exist_ok=True)
     throws = seeded_throws(throws_n, seed)
     (out / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
-    rows = []
+    entries = []
     for (barrier, perception), path in sorted(find_cells(runs_dir).items()):
         variants = [(barrier, False)] + ([("joint_cbf_filter", True)] if barrier == "joint_cbf" else [])
         for column, use_filter in variants:
             for regime in regimes:
-                policy = PolicyAdapter(str(path), perception, use_filter)
-                if regime == "deployment":
-                    res = run_deployment_regime(policy, PolicyAdapter(str(walk_path), "none"),
-                                                max(1, throws_n // rounds), rounds, device, seed)
-                else:
-                    res = run_reset_regime(policy, throws, device, num_envs, seed)
-                lo, hi = wilson_interval(res.successes, res.n)
-                rows.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
-                                 successes=res.successes, throws=res.n, falls=sum(res.falls),
-                                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
-                                 fall_pct=100 * sum(res.falls) / res.n))
-                print(f"{regime:10s} {perception:12s} {column:16s} {res.summary()}", flush=True)
+                entries.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
+                                    use_filter=use_filter))
+    run = functools.partial(_grid_entry, throws_n=throws_n, seed=seed, device=device, num_envs=num_envs,
+                            rounds=rounds, walk_path=str(walk_path) if walk_path else None)
+    if jobs > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_grid_worker_init, initargs=(jobs,)) as pool:
+            rows = list(pool.map(run, entries))
+    else:
+        rows = [run(entry) for entry in entries]
     _write_csv(rows, out / "results.csv")
     (out / "results.md").write_text(results_markdown(rows, throws_n, seed))
     plot_success_vs_observability(rows, out / "success_vs_observability.png")
     return rows
+
+
+def _grid_worker_init(jobs: int) -> None:
+    import os
+
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // jobs))
+
+
+def _grid_entry(entry: dict, throws_n: int, seed: int, device: str, num_envs: int | None, rounds: int,
+                walk_path: str | None) -> dict:
+    """One row of the grid: one policy (+filter or not) in one regime."""
+    policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"])
+    if entry["regime"] == "deployment":
+        res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), max(1, throws_n // rounds), rounds,
+                                    device, seed)
+    else:
+        res = run_reset_regime(policy, seeded_throws(throws_n, seed), device, num_envs, seed)
+    lo, hi = wilson_interval(res.successes, res.n)
+    print(f"{entry['regime']:10s} {entry['perception']:12s} {entry['barrier']:16s} {res.summary()}", flush=True)
+    return dict(regime=entry["regime"], perception=entry["perception"], barrier=entry["barrier"],
+                policy=entry["policy"], successes=res.successes, throws=res.n, falls=sum(res.falls),
+                success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
+                fall_pct=100 * sum(res.falls) / res.n)
 
 
 def _write_csv(rows: list[dict], path: Path) -> None:

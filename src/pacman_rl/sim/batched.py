@@ -127,11 +127,15 @@ class BatchedSim:
         substeps: physics steps per ``step()``.
         nconmax, njmax: contacts / constraint rows allocated per world.
         self_force_threshold: a self-contact counts in ``self_contacts`` above this normal force (N).
+        graphs: replay each warp-launch sequence (physics step, refresh, render) as a captured warp
+            graph: a CUDA graph on the GPU, a recorded launch stream replayed in C++ on the CPU
+            (4× faster than Python launches for the physics step of 8 worlds). False: launch eagerly.
     """
 
     def __init__(self, model: mujoco.MjModel, num_worlds: int, device: str = "auto", substeps: int = 4,
-                 nconmax: int = 48, njmax: int = 192, self_force_threshold: float = 10.0):
+                 nconmax: int = 48, njmax: int = 192, self_force_threshold: float = 10.0, graphs: bool = True):
         self.mj_model = model
+        self.graphs = graphs
         self.num_worlds = num_worlds
         self.substeps = substeps
         self.index = SceneIndex.from_model(model)
@@ -213,13 +217,14 @@ class BatchedSim:
         mjw.com_vel(self.model, self.data)
 
     def run_graph(self, key: str, fn) -> None:
-        """Run ``fn`` (warp launches only) on the sim's device, ordered after the torch work queued
-        before it and before the torch work queued after it. On CUDA, capture it once as warp graph
-        ``key`` (after one warm-up call that compiles and loads every kernel) and replay it; inside
-        ``recorded_by_torch`` the launches go straight into the enclosing torch CUDA graph instead."""
+        """Run ``fn`` (warp launches only) on the sim's device; on CUDA ordered after the torch work
+        queued before it and before the torch work queued after it. With ``graphs``, the first call
+        runs ``fn`` (compiling and loading every kernel) and captures it as warp graph ``key``; later
+        calls replay it. Inside ``recorded_by_torch`` the launches go straight into the enclosing
+        torch CUDA graph instead."""
         with wp.ScopedDevice(self.wp_device):
             if self.device != "cuda":
-                fn()
+                self._replay(key, fn)
                 return
             torch_stream = torch.cuda.current_stream()
             if self._recorded_by_torch:
@@ -238,14 +243,19 @@ class BatchedSim:
             # warp cannot capture on torch's legacy default stream: run on warp's stream, fenced by events
             warp_stream = wp.get_stream()
             warp_stream.wait_stream(wp.stream_from_torch(torch_stream))
-            if key not in self._graphs:
-                fn()  # this call's work, which also compiles and loads every kernel
-                self._graphs[key] = self._capture(key, fn)  # recorded, not run
-            elif self._graphs[key] is None:
-                fn()
-            else:
-                wp.capture_launch(self._graphs[key])
+            self._replay(key, fn)
             torch_stream.wait_stream(torch.cuda.ExternalStream(warp_stream.cuda_stream))
+
+    def _replay(self, key: str, fn) -> None:
+        if not self.graphs:
+            fn()
+        elif key not in self._graphs:
+            fn()  # this call's work, which also compiles and loads every kernel
+            self._graphs[key] = self._capture(key, fn)  # recorded, not run
+        elif self._graphs[key] is None:
+            fn()
+        else:
+            wp.capture_launch(self._graphs[key])
 
     @staticmethod
     def _capture(key: str, fn):
