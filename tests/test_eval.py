@@ -136,3 +136,13 @@ def test_trace_plot_and_rerun_recording(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     saved = json.loads((tmp_path / "result.json").read_text())
     assert saved["hits"] == result.hits and saved["summary"] == result.summary()
+
+
+def test_results_table_reports_falls_and_recovery_falls():
+    from pacman_rl.eval.benchmark import results_markdown
+
+    row = dict(regime="deployment", perception="gimbal", barrier="link_cbf", successes=90, throws=96, falls=2,
+               success_pct=93.75, ci_low=87.0, ci_high=97.1, fall_pct=2.1, recovery_falls=3)
+    md = results_markdown([row], 96, 0)
+    assert "| deployment | gimbal | — / 92 | 94 [87, 97] / 94 (+0) |" in md
+    assert "deployment gimbal/link_cbf: 2" in md and "gimbal/link_cbf: 3" in md.split("Recovery falls")[1]

@@ -400,7 +400,7 @@ def _grid_entry(entry: dict, throws_n: int, seed: int, device: str, num_envs: in
     return dict(regime=entry["regime"], perception=entry["perception"], barrier=entry["barrier"],
                 policy=entry["policy"], successes=res.successes, throws=res.n, falls=sum(res.falls),
                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
-                fall_pct=100 * sum(res.falls) / res.n)
+                fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0))
 
 
 def _write_csv(rows: list[dict], path: Path) -> None:
@@ -426,12 +426,17 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
                 cells.append(f"— / {ref}")
             else:
                 cells.append(f"{r['success_pct']:.0f} [{r['ci_low']:.0f}, {r['ci_high']:.0f}] / {ref} "
-                             f"({r['success_pct'] - ref:+.0f})")
+                             f"({round(r['success_pct']) - ref:+d})")  # Δ of the shown figures
         lines.append(f"| {regime} | {perception} | " + " | ".join(cells) + " |")
     falls = [r for r in rows if r["falls"]]
     lines += ["", f"Falls: {sum(r['falls'] for r in rows)} over all cells"
               + (" (" + ", ".join(f"{r['regime']} {r['perception']}/{r['barrier']}: {r['falls']}" for r in falls) + ")"
                  if falls else "")]
+    deployed = [r for r in rows if r["regime"] == "deployment"]
+    if deployed:
+        lines += ["", "Recovery falls (deployment, outside the trial windows, under the walk policy or the "
+                  "blend): " + ", ".join(f"{r['perception']}/{r['barrier']}: {r.get('recovery_falls', 0)}"
+                                         for r in deployed)]
     return "\n".join(lines) + "\n"
 
 
@@ -445,12 +450,12 @@ def plot_success_vs_observability(rows: list[dict], path: Path) -> None:
     order = ("state", "gimbal", "fixed_camera")
     regime = "deployment" if any(r["regime"] == "deployment" for r in rows) else "reset"
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
-    for column in BARRIER_COLUMNS:
+    for k, column in enumerate(BARRIER_COLUMNS):
         pts = [(i, r) for i, p in enumerate(order) for r in rows
                if r["regime"] == regime and r["perception"] == p and r["barrier"] == column]
         if not pts:
             continue
-        xs = [i for i, _ in pts]
+        xs = [i + 0.04 * (k - 1.5) for i, _ in pts]  # side by side, so equal values stay visible
         ys = [r["success_pct"] for _, r in pts]
         err = [[r["success_pct"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_pct"] for _, r in pts]]
         ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=column)
