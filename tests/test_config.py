@@ -95,3 +95,14 @@ def test_cli_reports_bad_config_in_one_line(capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "unknown key 'env.bogus'" in err and "\n" not in err
+
+
+def test_module_entry_runs_the_console_scripts():
+    """``python -m pacman_rl train|eval|play``: for machines that run the project from source."""
+    import subprocess
+    import sys
+
+    ok = subprocess.run([sys.executable, "-m", "pacman_rl", "eval", "--help"], capture_output=True, text=True)
+    assert ok.returncode == 0 and "usage: pacman-eval" in ok.stdout
+    bad = subprocess.run([sys.executable, "-m", "pacman_rl", "fly"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "usage: python -m pacman_rl {train|eval|play}" in bad.stderr
