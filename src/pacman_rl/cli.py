@@ -43,8 +43,8 @@ def train_main(argv=None) -> None:
 
 
 def _exit_if_cuda() -> None:
-    """End a finished CUDA process without interpreter teardown. On the H200 every finished
-    training process (checkpoint, export and tensorboard log already closed) hung in teardown
+    """End a finished CUDA process without interpreter teardown. On an H200, finished training
+    processes (checkpoint, export and tensorboard log already closed) often hung in teardown
     until killed; everything worth keeping is on disk, so skip the finalizers."""
     import os
 

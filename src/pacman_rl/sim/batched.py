@@ -1,7 +1,8 @@
 """BatchedSim: N worlds of the dodgeball scene on MuJoCo-Warp, with zero-copy torch views.
 
 Owns the mjwarp ``Model``/``Data``, the control step (``substeps`` physics steps plus the contact
-read-outs the environment needs, captured as one CUDA graph on the GPU), masked in-place writes of
+read-outs the environment needs, captured as one warp graph: a CUDA graph on the GPU, a recorded
+launch stream on the CPU), masked in-place writes of
 state, and the per-world ball radius. It knows nothing of rewards, throws or policies.
 
 State read after ``step()``: ``qpos``/``qvel`` are the integrated state; body poses (``xpos``,
@@ -129,7 +130,8 @@ class BatchedSim:
         self_force_threshold: a self-contact counts in ``self_contacts`` above this normal force (N).
         graphs: replay each warp-launch sequence (physics step, refresh, render) as a captured warp
             graph: a CUDA graph on the GPU, a recorded launch stream replayed in C++ on the CPU
-            (4× faster than Python launches for the physics step of 8 worlds). False: launch eagerly.
+            (on a 2-core CPU the bare physics step ran 17× faster than Python launches at 4 worlds,
+            1.7× at 64). False: launch every kernel from Python.
     """
 
     def __init__(self, model: mujoco.MjModel, num_worlds: int, device: str = "auto", substeps: int = 4,
