@@ -146,3 +146,11 @@ def test_results_table_reports_falls_and_recovery_falls():
     md = results_markdown([row], 96, 0)
     assert "| deployment | gimbal | — / 92 | 94 [87, 97] / 94 (+0) |" in md
     assert "deployment gimbal/link_cbf: 2" in md and "gimbal/link_cbf: 3" in md.split("Recovery falls")[1]
+
+
+def test_regime_both_needs_the_grid(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.eval_main(["--policy", "statue", "--regime", "both", "--throws", "2", "--device", "cpu"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: --regime both needs --grid; evaluate one policy with --regime reset or deployment"

@@ -60,8 +60,8 @@ def eval_main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="pacman-eval", description="Controlled dodge benchmark (seeded throws).")
     ap.add_argument("--policy", default="statue", help="statue | zero | PATH/policy.pt")
     ap.add_argument("--grid", default=None, help="runs directory: evaluate every cell of the grid")
-    ap.add_argument("--regime", default="reset", choices=["reset", "deployment", "both"],
-                    help="both: only with --grid")
+    ap.add_argument("--regime", default=None, choices=["reset", "deployment", "both"],
+                    help="default: both with --grid, else reset (both: only with --grid)")
     ap.add_argument("--throws", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
@@ -81,13 +81,15 @@ def eval_main(argv=None) -> None:
         from pacman_rl.eval.benchmark import evaluate, run_grid
 
         if args.grid is not None:
-            regimes = ("reset", "deployment") if args.regime == "both" else (args.regime,)
+            regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
                      regimes=regimes, rounds=args.rounds, jobs=args.jobs)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
 
-        result = evaluate(args.policy, args.throws, args.seed, args.regime, args.device, args.num_envs,
+        if args.regime == "both":
+            raise ValueError("--regime both needs --grid; evaluate one policy with --regime reset or deployment")
+        result = evaluate(args.policy, args.throws, args.seed, args.regime or "reset", args.device, args.num_envs,
                           args.out, args.perception, args.barrier_filter, args.walk_policy, args.rounds,
                           args.record, args.record_throws)
         print(result.summary())
