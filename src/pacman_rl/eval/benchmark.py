@@ -196,6 +196,11 @@ def deployment_throws(worlds: int, rounds: int, seed: int) -> Throws:
     return Throws(**{f.name: pick(getattr(up, f.name), getattr(down, f.name)) for f in dc_fields(Throws)})
 
 
+def deployment_worlds(throws_n: int, rounds: int) -> int:
+    """Worlds of a deployment sweep of about ``throws_n`` throws, ``rounds`` per world."""
+    return max(1, throws_n // rounds)
+
+
 def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int, rounds: int = 12,
                           device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS) -> Result:
     """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN; between throws
@@ -279,8 +284,8 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
     if regime == "deployment":
         if walk_policy is None:
             raise ValueError("--regime deployment needs --walk-policy (an export of configs/walk.yaml)")
-        worlds = max(1, throws_n // rounds)
-        result = run_deployment_regime(policy, PolicyAdapter(walk_policy, "none"), worlds, rounds, device, seed)
+        result = run_deployment_regime(policy, PolicyAdapter(walk_policy, "none"), deployment_worlds(throws_n, rounds),
+                                       rounds, device, seed)
     else:
         from pacman_rl.viz.record import ClearanceTrace, RerunRecorder, chain
 
@@ -363,7 +368,7 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
             for regime in regimes:
                 entries.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
                                     use_filter=use_filter))
-    run = functools.partial(_grid_entry, throws_n=throws_n, seed=seed, device=device, num_envs=num_envs,
+    run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
                             rounds=rounds, walk_path=str(walk_path) if walk_path else None)
     if jobs > 1:
         import multiprocessing
@@ -386,15 +391,15 @@ def _grid_worker_init(jobs: int) -> None:
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // jobs))
 
 
-def _grid_entry(entry: dict, throws_n: int, seed: int, device: str, num_envs: int | None, rounds: int,
+def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: int | None, rounds: int,
                 walk_path: str | None) -> dict:
-    """One row of the grid: one policy (+filter or not) in one regime."""
+    """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
     policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"])
     if entry["regime"] == "deployment":
-        res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), max(1, throws_n // rounds), rounds,
-                                    device, seed)
+        res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), deployment_worlds(len(throws), rounds),
+                                    rounds, device, seed)
     else:
-        res = run_reset_regime(policy, seeded_throws(throws_n, seed), device, num_envs, seed)
+        res = run_reset_regime(policy, throws, device, num_envs, seed)
     lo, hi = wilson_interval(res.successes, res.n)
     print(f"{entry['regime']:10s} {entry['perception']:12s} {entry['barrier']:16s} {res.summary()}", flush=True)
     return dict(regime=entry["regime"], perception=entry["perception"], barrier=entry["barrier"],

@@ -94,12 +94,11 @@ class PacmanRunner(OnPolicyRunner):
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
         if self.deadline is None:
             return super().learn(num_learning_iterations, init_at_random_ep_len)
-        deadline = self.deadline
         log = self.logger.log
 
         def log_then_check(**kwargs):
             log(**kwargs)
-            spent = torch.tensor([float(time.monotonic() >= deadline)], device=self.device)
+            spent = torch.tensor([float(time.monotonic() >= self.deadline)], device=self.device)
             if self.is_distributed:  # every rank stops at the same iteration
                 torch.distributed.all_reduce(spent, op=torch.distributed.ReduceOp.MAX)
             if spent.item():
