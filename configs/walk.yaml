@@ -5,7 +5,12 @@ env:
   task: walk
   perception: none
   barrier: none
+  reference_init: 0.0   # the dodge clips are not gaits: start from the default stand
+  home:
+    fraction: 0.0       # the walk env draws its own commands
   throws:
     standing_fraction: 1.0
+  rewards:
+    base_height: 1.0    # keeps the pelvis up while walking (the dodge recipe drops this row)
 train:
   amp: false

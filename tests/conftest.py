@@ -9,8 +9,13 @@ from pacman_rl.sim.scene import SceneIndex, build_model
 
 
 def cpu_config(num_envs: int = 2, *overrides: str):
-    """The base config on the CPU with ``num_envs`` worlds and extra ``key=value`` overrides."""
-    return load_config("base.yaml", ["device=cpu", f"env.num_envs={num_envs}", *overrides])
+    """The base config on the CPU with ``num_envs`` worlds and extra ``key=value`` overrides.
+
+    Physics and proprioceptive randomisation start off (tests of observations, physics and
+    barriers read clean state); a test of the randomisation turns it on with
+    ``env.randomization.enabled=true``."""
+    return load_config("base.yaml", ["device=cpu", f"env.num_envs={num_envs}", "env.randomization.enabled=false",
+                                     *overrides])
 
 
 @pytest.fixture(scope="session")

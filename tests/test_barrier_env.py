@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 from conftest import cpu_config
-from test_env import _outcomes, _replay
+from test_env import _replay
 
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.launcher import seeded_throws
@@ -16,31 +16,35 @@ def _close_throws(env):
     _replay(env, th, delay=0.02)
 
 
-def test_joint_cbf_executes_the_policy_target_and_the_filter_does_not():
-    guided = DodgeEnv(cpu_config(2, "env.barrier=joint_cbf"))
+def test_joint_cbf_trains_with_the_projection_and_the_filter_evaluates_with_it():
+    """joint_cbf executes q + v*·Δt while training (the release's), like joint_cbf_filter at
+    evaluation; with ``barriers.filter_in_training=false`` it executes the policy's own target."""
+    unfiltered = DodgeEnv(cpu_config(2, "env.barrier=joint_cbf", "env.barriers.filter_in_training=false"))
+    trained = DodgeEnv(cpu_config(2, "env.barrier=joint_cbf"))
     filtered = DodgeEnv(cpu_config(2, "env.barrier=joint_cbf_filter"))
-    for env in (guided, filtered):
+    for env in (unfiltered, trained, filtered):
         _close_throws(env)
     actions = torch.zeros(2, 29)
     q_default = torch.tensor(g1.DEFAULT_JOINT_POS, dtype=torch.float32)
-    acted = False
+    acted = {id(trained): False, id(filtered): False}
     for _ in range(20):
-        guided.step(actions)
-        filtered.step(actions)
-        assert torch.allclose(guided.sim.ctrl[:, :29], q_default.expand(2, -1))
-        jc = filtered.joint_cbf
-        expect = torch.where(jc.acting.unsqueeze(-1), jc.target, q_default.expand(2, -1))
-        torch.testing.assert_close(filtered.sim.ctrl[:, :29], expect)
-        acted |= bool(jc.acting.any())
-        assert (jc.r_correction <= 0).all() and (jc.r_buffer <= 0).all()
-    assert acted, "the projection should act while a ball closes in"
+        for env in (unfiltered, trained, filtered):
+            env.step(actions)
+        assert torch.allclose(unfiltered.sim.target[:, :29], q_default.expand(2, -1))
+        for env in (trained, filtered):
+            jc = env.joint_cbf
+            expect = torch.where(jc.acting.unsqueeze(-1), jc.target, q_default.expand(2, -1))
+            torch.testing.assert_close(env.sim.target[:, :29], expect)
+            acted[id(env)] |= bool(jc.acting.any())
+            assert (jc.r_correction <= 0).all() and (jc.r_buffer <= 0).all()
+    assert all(acted.values()), "the projection should act while a ball closes in"
 
 
 def test_reward_rows_per_barrier_mode():
     rows = {mode: set(DodgeEnv(cpu_config(2, f"env.barrier={mode}"))._reward_terms)
             for mode in ("none", "link_cbf", "joint_cbf")}
-    assert "link_cbf" in rows["link_cbf"] and "link_cbf" not in rows["none"] | rows["joint_cbf"]
-    assert {"joint_cbf_correction", "joint_cbf_buffer"} <= rows["joint_cbf"]
+    assert "link_cbf" in rows["link_cbf"] and "link_cbf" not in rows["none"]
+    assert {"link_cbf", "joint_cbf_correction", "joint_cbf_buffer"} <= rows["joint_cbf"]  # the release keeps 0.27
     assert not {"joint_cbf_correction", "joint_cbf_buffer"} & (rows["none"] | rows["link_cbf"])
     env = DodgeEnv(cpu_config(2, "env.barrier=link_cbf"), freeze_robot=True)
     _close_throws(env)
@@ -51,15 +55,28 @@ def test_reward_rows_per_barrier_mode():
     assert seen < 0.0  # a ball closing on the statue costs clearance reward
 
 
-def test_filter_raises_statue_survival():
-    """A zero-action robot under +filter survives more of the 100 seeded throws than the frozen statue."""
+def _hits_within(env, steps: int) -> torch.Tensor:
+    """(N,) the ball hit the robot within ``steps`` control steps (a fall first is not a hit)."""
+    hit = torch.zeros(env.num_envs, dtype=torch.bool)
+    fell = torch.zeros_like(hit)
+    for _ in range(steps):
+        env.step(torch.zeros(env.num_envs, 29))
+        hit |= env.last_hit & ~fell
+        fell |= env.last_fall
+    return hit
+
+
+def test_filter_lowers_the_statue_hit_count():
+    """A zero-action robot under +filter is hit by fewer of the 100 seeded throws than the frozen
+    statue, counted over the flights (0.9 s from the reset; the zero-action robot sags and falls
+    later, after about 1.5 s)."""
     n = 100
     throws = seeded_throws(n, seed=0)
     statue = DodgeEnv(cpu_config(n), freeze_robot=True)
     _replay(statue, throws)
-    statue_ok = int((_outcomes(statue) == 0).sum())
+    statue_hits = int(_hits_within(statue, 45).sum())
     filtered = DodgeEnv(cpu_config(n, "env.barrier=joint_cbf_filter"))
     _replay(filtered, throws)
-    filtered_ok = int((_outcomes(filtered) == 0).sum())
-    print(f"statue: {statue_ok}/{n} survived; zero action + joint_cbf_filter: {filtered_ok}/{n} survived")
-    assert filtered_ok > statue_ok
+    filtered_hits = int(_hits_within(filtered, 45).sum())
+    print(f"hit within 0.9 s: statue {statue_hits}/{n}, zero action + joint_cbf_filter {filtered_hits}/{n}")
+    assert filtered_hits < statue_hits

@@ -65,7 +65,8 @@ def test_deploy_observation_matches_the_training_env():
     """Sim-to-real contract: builder + perception node fed the sim's full-resolution masked depth give
     the training env's actor observation (randomisation off, 4× supersampled camera) to 1e-5."""
     cfg = cpu_config(2, "env.perception=fixed_camera", "env.camera.supersample=4", "env.camera.randomize=false",
-                     "env.throws.interval=[0.1,0.2]", "env.throws.standing_fraction=0", "env.reset_joint_noise=0")
+                     "env.throws.interval=[0.1,0.2]", "env.throws.standing_fraction=0", "env.reset_joint_noise=0",
+                     "env.home.fraction=0", "env.reference_init=0")
     env = DodgeEnv(cfg)
     layout = env.layout
     meta = policy_metadata(cfg, layout, env.num_actor_obs, 0)

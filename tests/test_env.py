@@ -188,8 +188,9 @@ def _replay(env, throws, delay=0.06):
     env.sim.forward()
 
 
-def _outcomes(env, max_steps=60):
-    """Latch, per world, the first throw's outcome: hit (True) or flight over without a hit (False)."""
+def _outcomes(env, max_steps=90):
+    """Latch, per world, the first throw's outcome: hit (True) or the ball's live time (1.5 s) over
+    without a hit (False)."""
     n = env.num_envs
     outcome = torch.full((n,), -1)
     zero = torch.zeros(n, env.num_actions)
@@ -231,8 +232,9 @@ def test_statue_survives_few_frontal_throws():
 def test_captured_warp_graphs_match_python_launches(perception):
     """The recorded CPU launch streams (physics, refresh after resets, render) replay exactly what
     launching every kernel from Python computes: observations, hits and resets bit for bit."""
-    cfg = cpu_config(4, f"env.perception={perception}", "env.barrier=joint_cbf", "env.throws.interval=[0.1,0.3]",
-                     "env.camera.randomize=false")
+    cfg = cpu_config(4, f"env.perception={perception}", "env.barrier=joint_cbf", "env.throws.interval=[0.4,0.5]",
+                     "env.throws.distance=[1.0,1.5]", "env.throws.flight_time=[0.3,0.35]",
+                     "env.throws.standing_fraction=0", "env.camera.randomize=false")
     captured, eager = DodgeEnv(cfg), DodgeEnv(cfg)
     eager.sim.graphs = False
     gen = torch.Generator().manual_seed(0)

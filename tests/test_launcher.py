@@ -110,20 +110,42 @@ def test_timers_standing_worlds_and_replay():
     assert abs(launcher.standing.float().mean().item() - 0.2) < 0.01
     assert launcher.timer.min() >= 1.0 and launcher.timer.max() <= 4.0
 
-    # replay: world 0 fires after 0.1 s, world 1 after 0.3 s, then again 0.2 s after landing
+    # replay: world 0 fires after 0.1 s, world 1 after 0.3 s, then again 0.2 s after the flight ended
     launcher = Launcher(cfg, 2, "cpu", torch.Generator().manual_seed(0), control_dt=0.02)
     th = seeded_throws(4, seed=0)
     sched = th.index(torch.tensor([[0, 1], [2, 3]]))
     launcher.set_schedule(sched, torch.tensor([[0.1, 0.2], [0.3, 0.2]]))
     launcher.reset(torch.ones(2, dtype=torch.bool))
     fired_at = {0: [], 1: []}
-    ball = torch.zeros(2, 3)
     for step in range(60):
-        floor = torch.tensor([step == 20, False])  # world 0's first ball lands at step 20
-        fire, *_ = launcher.update(ball, floor, torch.zeros(2, 2), torch.zeros(2), torch.zeros(2, 2), 0.005)
+        ball = torch.zeros(2, 3)
+        ball[0, 0] = 20.0 if step == 20 else 0.0  # world 0's first ball leaves play at step 20
+        fire, *_ = launcher.update(ball, torch.zeros(2, 2), torch.zeros(2), torch.zeros(2, 2), 0.005)
         for w in range(2):
             if fire[w]:
                 fired_at[w].append(step)
-    assert fired_at[0] == [4, 30]  # 5 steps of 0.02 s; then 10 steps after the landing at step 20
-    assert fired_at[1] == [14]  # in flight ever after (no landing reported)
+    assert fired_at[0] == [4, 30]  # 5 steps of 0.02 s; then 10 steps after the flight ended at step 20
+    assert fired_at[1] == [14]  # live ever after (its 1.5 s live time is not over by step 59)
     assert launcher.throws_fired.tolist() == [2, 1]
+
+
+def test_random_throws_rearm_at_each_launch_and_replace_a_live_ball():
+    """The release's timer: the next throw comes ``interval`` after the previous launch, whether
+    or not that ball is still live (a live ball is then replaced: its flight ends)."""
+    launcher = Launcher(ThrowCfg(interval=(1.0, 1.0), standing_fraction=0.0, max_flight=1.5), 1, "cpu",
+                        torch.Generator().manual_seed(0), control_dt=0.02)
+    launcher.reset(torch.ones(1, dtype=torch.bool))
+    fired, ended, parked = [], [], []
+    for step in range(160):
+        fire, _, _, _, park = launcher.update(torch.zeros(1, 3), torch.zeros(1, 2), torch.zeros(1), torch.zeros(1, 2),
+                                              0.005)
+        if fire[0]:
+            fired.append(step)
+        if launcher.ended[0]:
+            ended.append(step)
+        if park[0]:
+            parked.append(step)
+    assert fired == [49, 99, 149]  # every 50 control steps (1 s) from the reset
+    assert ended == [99, 149]  # each live ball is replaced by the next throw (1 s < 1.5 s live time)
+    assert parked == []  # replaced, never parked
+    assert launcher.in_flight[0]

@@ -185,7 +185,8 @@ def test_randomisation_off_is_bit_exact_and_each_knob_does_only_its_part():
     base = cpu_config(1).env.camera
     clean = _synthetic_frame()
     ball = clean < 5.0
-    off = dataclasses.replace(base, ball_dropout=0.0, pixel_dropout=0.0, depth_jitter=0.0, edge_flicker=0.0)
+    off = dataclasses.replace(base, ball_dropout=0.0, pixel_dropout=0.0, depth_jitter=0.0, edge_flicker=0.0,
+                              depth_offset=0.0)
     assert torch.equal(randomize_depth(clean, 5.0, off, torch.Generator()), clean)
 
     gen = lambda: torch.Generator().manual_seed(1)  # noqa: E731

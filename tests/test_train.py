@@ -17,7 +17,7 @@ from pacman_rl.deploy.export import load_policy
 from pacman_rl.rl.train import train
 
 TINY = ["device=cpu", "env.num_envs=8", "train.num_steps_per_env=4", "train.save_interval=1",
-        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp_batch_size=64",
+        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp_pairs_per_env=8",
         "train.amp_hidden_dims=[64,32]"]
 
 
@@ -53,7 +53,7 @@ def test_export_reproduces_the_training_policy(state_run):
 
     cfg = load_config("link_cbf_state.yaml", [*TINY, "train.amp=false"])
     env = DodgeEnv(cfg)
-    runner = PacmanRunner(env, rsl_rl_config(cfg, None, env.dt), log_dir=None, device="cpu", cfg=cfg)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, None), log_dir=None, device="cpu", cfg=cfg)
     runner.load(str(state_run / "latest.pt"), load_cfg={"actor": True})
     module, meta = load_policy(state_run / "export")
     obs = env.get_observations()
@@ -116,3 +116,52 @@ def test_walk_policy_trains_on_commands(tmp_path):
     train("walk.yaml", [*TINY, "train.max_iterations=1"], run_dir=str(tmp_path))
     meta = json.loads((tmp_path / "export" / "policy.json").read_text())
     assert meta["perception"] == "none" and meta["obs_dim"] == 384
+
+
+def _ppo_batch_terms(alg, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """What PPO's losses are made of, per sample of one stored minibatch under ``alg``'s models:
+    the value prediction and the probability ratio of the stored actions."""
+    alg.actor(batch.observations, stochastic_output=True)
+    log_prob = alg.actor.get_output_log_prob(batch.actions)
+    values = alg.critic(batch.observations)
+    return values, torch.exp(log_prob - batch.old_actions_log_prob.squeeze(-1))
+
+
+def test_compact_resume_round_trips(tmp_path):
+    """Train 2 iterations and save; resume from ``resume.pt`` into a fresh run: the next
+    iteration's actions, and what its PPO losses are made of (per-sample values and probability
+    ratios of the stored actions), match the uninterrupted run's on the same rollout up to the
+    fp16 weights. (The optimiser state is not in the file: the update's later minibatch steps
+    differ by Adam's fresh moments.)"""
+    from pacman_rl.config import load_config
+    from pacman_rl.envs.dodge import DodgeEnv
+    from pacman_rl.rl.train import RESUME_LIMIT_BYTES, PacmanRunner, rsl_rl_config
+
+    torch.manual_seed(0)  # the policy's action noise
+    cfg = load_config("link_cbf_state.yaml", [*TINY, "train.amp=false", "train.max_iterations=2"])
+    env_a = DodgeEnv(cfg)
+    run_a = PacmanRunner(env_a, rsl_rl_config(cfg, None), log_dir=str(tmp_path / "a"), device="cpu", cfg=cfg)
+    run_a.learn(2)
+    resume = tmp_path / "a" / "resume.pt"
+    assert resume.stat().st_size < RESUME_LIMIT_BYTES
+    run_b = PacmanRunner(DodgeEnv(cfg), rsl_rl_config(cfg, None), log_dir=None, device="cpu", cfg=cfg)
+    run_b.load(str(resume))
+    assert run_b.current_learning_iteration == 1 and run_b.logger.tot_timesteps == run_a.logger.tot_timesteps
+    assert run_b.alg.learning_rate == run_a.alg.learning_rate
+    # the next iteration's rollout, collected once by the uninterrupted run
+    alg_a, alg_b = run_a.alg, run_b.alg
+    obs = env_a.get_observations()
+    with torch.inference_mode():
+        for _ in range(cfg.train.num_steps_per_env):
+            mean_a, mean_b = alg_a.get_policy()(obs), alg_b.get_policy()(obs)
+            torch.testing.assert_close(mean_b, mean_a, atol=2e-3, rtol=0)  # fp16 weights
+            obs, rew, done, extras = env_a.step(alg_a.act(obs))
+            alg_a.process_env_step(obs, rew, done, extras)
+        alg_a.compute_returns(obs)
+    batch = next(alg_a.storage.mini_batch_generator(1, 1))
+    with torch.no_grad():
+        for got, want in zip(_ppo_batch_terms(alg_b, batch), _ppo_batch_terms(alg_a, batch)):
+            torch.testing.assert_close(got, want, rtol=1e-2, atol=1e-3)
+    ckpt = torch.load(resume, weights_only=False)
+    assert "optimizer_state_dict" not in ckpt and ckpt["actor_state_dict"]["mlp.0.weight"].dtype == torch.float16
+

@@ -56,6 +56,10 @@ class SimCfg:
     """Head camera upward pitch about the torso's y axis, degrees."""
     gimbal_range: float = 30.0
     """Gimbal pitch range about the mount, ± degrees (used when the scene has the gimbal)."""
+    motor_model: bool = True
+    """The release's actuator model at every substep (SPEC §1): the servo torque is clipped to the
+    motor's peak torque with / against the direction of motion, and joint friction
+    Fs·tanh(q̇/0.01) + Fd·q̇ opposes motion. Off: the plain PD clipped to the effort limit."""
 
 
 @dataclass
@@ -67,7 +71,8 @@ class ThrowCfg:
     standing_fraction: float = 0.2
     """Share of worlds that stay ball-free for the whole episode (standing anchors)."""
     interval: Range = (1.0, 4.0)
-    """Delay before the next throw, after the previous ball landed or left."""
+    """Delay before the next throw, s, counted from the previous launch (the release re-arms the
+    timer at each launch; a ball still live is then taken out of play by the new throw)."""
     up_fraction: float = 0.5
     """Share of UP threats (the rest are DOWN)."""
     radius: Range = (0.075, 0.125)
@@ -99,7 +104,16 @@ class ThrowCfg:
     omni_down_aim_height: Range = (0.3, 0.7)
     """Omni: DOWN arrival height (UP uses up_aim_height)."""
     max_flight: float = 1.5
-    """A flight longer than this (s) ends the throw (the ball is taken out of play)."""
+    """A ball is live (any contact with the robot is a hit, also after a bounce) for this long
+    after its launch, s; then it is parked."""
+    park_offset: tuple[float, float, float] = (0.0, 3.0, 0.1)
+    """Where a ball out of play rests: the world's home (spawn point) + this offset, m, world
+    frame; the height is raised to the ball's radius so it lies on the floor. Near the robot, as in
+    the release: the oracle and critic see the parked ball, and a far one (the old −50 m) made
+    the observation normaliser's spread so wide that an in-flight ball moved the input ~0.02 σ."""
+    hit_velocity_jump: float = 1.5
+    """Fallback hit test: a live ball whose velocity changes by more than this between control
+    steps (m/s) without touching the floor has hit the robot (a contact the list missed)."""
 
 
 @dataclass
@@ -120,14 +134,24 @@ class PerceptionCfg:
     """Stacked frames, control steps ago, newest first."""
     randomize: bool = True
     """Apply the four sim-to-real randomisations below (training); evaluation turns this off."""
-    ball_dropout: float = 0.05
+    ball_dropout: float = 0.02
     """Probability per frame that the whole ball is missing (a lost track)."""
     pixel_dropout: float = 0.1
     """Probability per ball pixel that it reads empty (ragged masks)."""
-    depth_jitter: float = 0.02
-    """Standard deviation of Gaussian depth noise on ball pixels, m."""
-    edge_flicker: float = 0.05
+    depth_offset: float = 0.15
+    """Coherent depth error: one offset per world and frame, uniform in ± this, m, added to every
+    ball pixel (a stereo camera's range bias)."""
+    depth_jitter: float = 0.03
+    """Standard deviation of Gaussian depth noise per ball pixel, m."""
+    edge_flicker: float = 0.15
     """Probability per pixel bordering the ball that it flips to the ball's depth."""
+    clutter_fraction: float = 0.6
+    """Share of worlds whose frames carry a static clutter blob (a false segment that does not
+    move) for the whole episode."""
+    clutter_size: tuple[int, int] = (1, 3)
+    """Clutter blob side length range, pixels of the 16 × 9 frame."""
+    clutter_depth: Range = (0.5, 4.5)
+    """Clutter blob depth range, m."""
 
 
 @dataclass
@@ -138,45 +162,59 @@ class BarrierCfg:
     """Added to every collision radius to make a link's effective radius, m."""
     point_spacing: float = 1.0
     """Largest gap between the spheres that cover a capsule, in units of their effective radius."""
-    min_ball_speed: float = 0.1
-    """Below this ball speed (m/s) a ball is not a threat and every barrier is off."""
+    min_ball_speed: float = 0.5
+    """Below this horizontal ball speed (m/s) a ball is not a threat and every barrier is off
+    (the release's gate)."""
+    sensing_range: float = 4.0
+    """Joint-CBF: a ball farther than this from the pelvis is not yet a threat, m."""
     link_alpha: float = 1.0
     """Link-CBF class-K gain α, 1/s."""
     link_clip: float = 2.0
     """Link-CBF clip c: r_clear ∈ [−c, 0]."""
-    joint_alpha: float = 1.0
-    """Joint-CBF class-K gain α on the squared barrier, 1/s."""
-    buffer: float = 0.05
-    """Joint-CBF d_buf added to the contact distance, m."""
-    urgency_max: float = 1.0
-    """Joint-CBF urgency margin δ_max, m²/s (not given by the paper: ~20 % of 2 rᵀṗ_b for a ball
-    0.5 m away closing at 5 m/s)."""
-    urgency_time: float = 0.3
-    """Joint-CBF T_alert, s: δ grows from 0 at this time-to-contact to δ_max at contact (about half
-    the flight time; not given by the paper)."""
+    joint_alpha: float = 1.5
+    """Joint-CBF class-K gain α on the squared barrier, 1/s (the release's)."""
+    buffer: float = 0.25
+    """Joint-CBF d_buf added to the contact distance, m (the release's)."""
+    urgency_max: float = 2.0
+    """Joint-CBF urgency margin δ_max, m²/s (the release's)."""
+    urgency_time: float = 0.4
+    """Joint-CBF T_alert, s: δ grows from 0 at this time-to-contact to δ_max at contact (the
+    release's)."""
+    filter_in_training: bool = True
+    """joint_cbf cells execute the projected target q + v*·Δt while training, as the release does
+    (the benchmark evaluates the policy without it as ``joint_cbf`` and with it as ``+filter``)."""
     safe_distance: float = 0.1
     """Joint-CBF buffer cost d_safe on the linear clearance, m."""
 
 
 @dataclass
 class RewardCfg:
-    """Reward weights (SPEC §7). Each term is multiplied by its weight and by the control step."""
+    """Reward weights (SPEC §7). Each task term is multiplied by its weight and by the control
+    step; the AMP style term is not (``train.amp_task_share`` mixes the two)."""
 
     distance_to_core: float = 1.0
     link_cbf: float = 0.27
     joint_cbf_correction: float = 0.1
     joint_cbf_buffer: float = 1.0
     amp_style: float = 0.5
+    """Weight of the style reward max(0, 1 − ¼(D − 1)²), per step (not × dt)."""
     station_hold: float = 0.3
     stillness_when_safe: float = 0.5
     action_rate_when_safe: float = -0.05
-    base_height: float = 1.0
+    base_height: float = 0.0
+    """Off, as in the release (its final reward set drops root-height tracking); the walk policy
+    keeps it."""
+    track_lin_vel: float = 0.5
+    """Walk-home worlds: exp(−‖v_cmd,xy − v_xy‖²) (body frame)."""
+    track_ang_vel: float = 0.5
+    """Walk-home worlds: exp(−(ω_cmd,z − ω_z)² / π²)."""
     angular_stability: float = 0.5
     fall: float = -200.0
     joint_acceleration: float = -2.5e-7
     joint_limit: float = -10.0
     action_rate: float = -0.01
     foot_slip: float = -0.25
+    """Σ over feet in contact of ‖v_foot,xy‖², only where ‖command‖ > ``foot_slip_command``."""
     self_collision: float = -0.1
     station_sigma: float = 1.5
     """Station hold length scale, m."""
@@ -186,6 +224,52 @@ class RewardCfg:
     """A self-contact counts when its normal force exceeds this, N."""
     soft_joint_limit: float = 0.9
     """Joint-limit penalty starts at this fraction of each joint's range about its centre."""
+    foot_slip_command: float = 0.1
+    """Foot slip is penalised only where the command's norm exceeds this (walking home)."""
+
+
+@dataclass
+class HomeCfg:
+    """The world mix of the release (SPEC §7): of the thrown-at worlds, this share has a home
+    and a P-controller twist command that walks the robot back after each displacement; the
+    others (and the ball-free worlds) keep a zero command."""
+
+    fraction: float = 0.5
+    """Share of the thrown-at worlds that walk home (the release: half)."""
+    kp: float = 1.5
+    """Proportional gain on the position error (1/s) and on the heading error (1/s)."""
+    max_lin_vel: float = 1.3
+    """Linear command norm limit, m/s."""
+    max_ang_vel: float = 1.5
+    """Yaw-rate command limit, rad/s."""
+
+
+@dataclass
+class RandomizationCfg:
+    """Training-time physics and sensor randomisation (SPEC §7); ``pacman-eval`` turns it off."""
+
+    enabled: bool = True
+    """Apply every knob below (the depth camera's own knobs are ``env.camera.randomize``)."""
+    push_interval: Range = (1.0, 3.0)
+    """Time between pushes, s."""
+    push_lin_vel: tuple[float, float, float] = (1.0, 0.5, 0.4)
+    """Push: uniform velocity change of the pelvis within ± these, m/s (x, y, z world frame)."""
+    push_ang_vel: tuple[float, float, float] = (0.52, 0.52, 0.78)
+    """Push: uniform angular velocity change within ± these, rad/s (roll, pitch, yaw, world frame)."""
+    foot_friction: Range = (0.3, 1.2)
+    """Sliding friction of the foot soles, drawn per world at reset."""
+    encoder_bias: float = 0.015
+    """Constant joint-angle reading error per world and joint, uniform in ± this, rad."""
+    torso_com_offset: tuple[float, float, float] = (0.025, 0.025, 0.03)
+    """Torso centre-of-mass offset per world, uniform in ± these, m (x, y, z torso frame)."""
+    noise_ang_vel: float = 0.2
+    """Observation noise (uniform ±) on the gyro, rad/s."""
+    noise_gravity: float = 0.05
+    """Observation noise (uniform ±) on the projected gravity."""
+    noise_joint_pos: float = 0.01
+    """Observation noise (uniform ±) on the joint angles, rad."""
+    noise_joint_vel: float = 0.5
+    """Observation noise (uniform ±) on the joint velocities, rad/s."""
 
 
 @dataclass
@@ -234,6 +318,11 @@ class EnvCfg:
     """Uniform noise on the joint angles at reset, ± rad."""
     reset_yaw: bool = True
     """Draw the initial heading uniformly (throws are relative to the heading)."""
+    reference_init: float = 0.5
+    """Share of resets that start from a random frame of the motion clips (pose, root height and
+    velocities; heading drawn as above); the rest start from the default stand. The release
+    starts every reset from a clip frame; half stay on the default stand here because every
+    benchmark trial starts there."""
     fall_tilt: float = 80.0
     """Fall: pelvis tilt from upright beyond this, degrees."""
     fall_height: float = 0.45
@@ -246,6 +335,8 @@ class EnvCfg:
     camera: PerceptionCfg = field(default_factory=PerceptionCfg)
     barriers: BarrierCfg = field(default_factory=BarrierCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
+    home: HomeCfg = field(default_factory=HomeCfg)
+    randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
     walk: WalkCfg = field(default_factory=WalkCfg)
 
 
@@ -262,12 +353,17 @@ class TrainCfg:
     num_steps_per_env: int = 24
     """Control steps per world per iteration."""
     save_interval: int = 100
-    """Write a checkpoint (and its export) every this many iterations."""
+    """Write a checkpoint (and its export, and the compact ``resume.pt``) every this many iterations."""
     actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
     activation: str = "elu"
     init_noise_std: float = 1.0
     """Initial action standard deviation of the Gaussian policy."""
+    min_action_std: float = 0.05
+    """Floor of the policy's action standard deviation (the release's)."""
+    random_episode_start: bool = True
+    """Start every world's first episode at a random fraction of its length, so that time-outs
+    (and the resets after them) do not come in step across worlds."""
     learning_rate: float = 1e-3
     num_learning_epochs: int = 5
     num_mini_batches: int = 4
@@ -278,17 +374,37 @@ class TrainCfg:
     desired_kl: float = 0.01
     max_grad_norm: float = 1.0
     amp: bool = True
-    """Add the AMP style reward (needs motion clips)."""
+    """Add the AMP style reward (needs motion clips). Not used when distilling."""
+    teacher: str = ""
+    """Distil instead of RL: a state-oracle teacher of the same barrier mode (``policies/<cell>``,
+    a run directory or an export folder) that the perception student imitates by DAgger
+    (``rl/distill.py``); empty: PPO (+ AMP) from scratch, the paper's protocol."""
+    teacher_mix_iterations: int = 100
+    """DAgger: the teacher's action is executed with a probability that decays linearly from 1
+    to 0 over this many iterations; the student acts alone from then on."""
+    distill_epochs: int = 2
+    """DAgger: passes over each rollout (one gradient step per stored control step)."""
+    distill_learning_rate: float = 1e-3
+    """DAgger: Adam step size of the student."""
     motion_dir: str = ""
     """Folder of .npz reference clips; empty = the project's motions/."""
+    amp_task_share: float = 0.5
+    """Per-step reward = share · r_task + (1 − share) · amp_style · style (the release: 0.5 ·
+    r_task + 0.5 · (0.5 · style)); the style term is not multiplied by dt, so it is most of the
+    return and pulls the policy toward the clips' repertoire."""
     amp_learning_rate: float = 1e-4
-    amp_hidden_dims: tuple[int, ...] = (1024, 512)
+    amp_hidden_dims: tuple[int, ...] = (1024, 512, 256)
+    """Discriminator trunk (the release's)."""
+    amp_weight_decay: tuple[float, float] = (1e-3, 1e-2)
+    """Discriminator weight decay of the trunk and of the output layer (the release's)."""
     amp_grad_penalty: float = 10.0
     amp_replay_size: int = 200000
     """Policy (s, s') pairs kept for the discriminator."""
-    amp_batch_size: int = 4096
+    amp_pairs_per_env: int = 6
+    """Policy pairs (and as many expert pairs) the discriminator trains on per iteration, per
+    world: 49 152 at 8192 worlds, the release's ~49 k."""
     amp_num_batches: int = 4
-    """Discriminator steps per PPO update."""
+    """Discriminator steps per PPO update (the pairs split into this many batches)."""
 
 
 @dataclass
@@ -442,27 +558,39 @@ def config_from_dict(data: dict, source: str = "config") -> Config:
 
 
 def _check_ranges(cfg: Config, source: str) -> None:
+    env, t = cfg.env, cfg.train
+    unit = lambda x: 0.0 <= x <= 1.0  # noqa: E731
     checks = {
-        "env.num_envs": cfg.env.num_envs >= 1,
-        "env.history": cfg.env.history >= 1,
+        "env.num_envs": env.num_envs >= 1,
+        "env.history": env.history >= 1,
         "sim.substeps": cfg.sim.substeps >= 1,
         "sim.timestep": cfg.sim.timestep > 0,
-        "env.throws.standing_fraction": 0.0 <= cfg.env.throws.standing_fraction <= 1.0,
-        "env.throws.up_fraction": 0.0 <= cfg.env.throws.up_fraction <= 1.0,
-        "env.camera.supersample": cfg.env.camera.supersample >= 1,
-        "env.camera.pool_percentile": 0.0 <= cfg.env.camera.pool_percentile <= 1.0,
-        "env.camera.far": cfg.env.camera.far > cfg.env.camera.near > 0.0,
-        "env.camera.frame_offsets": len(cfg.env.camera.frame_offsets) >= 1
-        and all(o >= 0 for o in cfg.env.camera.frame_offsets),
+        "env.throws.standing_fraction": unit(env.throws.standing_fraction),
+        "env.throws.up_fraction": unit(env.throws.up_fraction),
+        "env.throws.max_flight": env.throws.max_flight > 0,
+        "env.camera.supersample": env.camera.supersample >= 1,
+        "env.camera.pool_percentile": unit(env.camera.pool_percentile),
+        "env.camera.far": env.camera.far > env.camera.near > 0.0,
+        "env.camera.frame_offsets": len(env.camera.frame_offsets) >= 1
+        and all(o >= 0 for o in env.camera.frame_offsets),
+        "env.camera.clutter_fraction": unit(env.camera.clutter_fraction),
+        "env.camera.clutter_size": env.camera.clutter_size[0] >= 1,
+        "env.home.fraction": unit(env.home.fraction),
+        "env.reference_init": unit(env.reference_init),
+        "train.amp_task_share": unit(t.amp_task_share),
+        "train.amp_pairs_per_env": t.amp_pairs_per_env >= 1,
+        "train.amp_num_batches": t.amp_num_batches >= 1,
+        "train.min_action_std": t.min_action_std > 0,
     }
     for key, ok in checks.items():
         if not ok:
             raise ConfigError(f"{source}: {key}: value out of range")
-    for section in (cfg.env.throws,):
+    for name, section in (("env.throws", env.throws), ("env.camera", env.camera),
+                          ("env.randomization", env.randomization), ("env.walk", env.walk)):
         for f in dataclasses.fields(section):
             value = getattr(section, f.name)
-            if isinstance(value, tuple) and value[0] > value[1]:
-                raise ConfigError(f"{source}: env.throws.{f.name}: low {value[0]} > high {value[1]}")
+            if isinstance(value, tuple) and len(value) == 2 and f.name != "frame_offsets" and value[0] > value[1]:
+                raise ConfigError(f"{source}: {name}.{f.name}: low {value[0]} > high {value[1]}")
 
 
 def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:

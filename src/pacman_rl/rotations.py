@@ -46,6 +46,18 @@ def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.cos(half), zero, zero, torch.sin(half)], dim=-1)
 
 
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a ⊗ b of (…, 4) quaternions (the rotation b, then a)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], dim=-1)
+
+
 def matrix_to_6d(r: torch.Tensor) -> torch.Tensor:
     """(…, 3, 3) → (…, 6): the first two columns, the continuous 6-D rotation representation."""
     return torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)

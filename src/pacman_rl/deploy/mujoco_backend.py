@@ -3,7 +3,8 @@ depth image with a ball mask from MuJoCo's ray casting (``mj_multiRay``, no Open
 that replays the benchmark's seeded throws.
 
 Implements ``RobotBackend``: each ``send_targets`` advances the simulation by one control step
-(``substeps`` physics steps), so the loop's clock is the simulation's. The camera sees what the
+(``substeps`` physics steps, each preceded by the release's motor model ``g1.motor_command`` when
+``SimCfg.motor_model`` is on), so the loop's clock is the simulation's. The camera sees what the
 training renderer sees: only the ball's geom group and the robot's collision group are traced.
 """
 
@@ -60,8 +61,18 @@ class MujocoBackend(RobotBackend):
             raise ValueError(f"q_target: expected 29 finite values, got shape {q_target.shape}")
         self.data.ctrl[: g1.NUM_JOINTS] = q_target
         for _ in range(self.substeps):
+            if self.cfg.motor_model:
+                self._apply_motor_model(q_target)
             mujoco.mj_step(self.model, self.data)
         self._update_ball()
+
+    def _apply_motor_model(self, q_target: np.ndarray) -> None:
+        """Write ``g1.motor_command`` for the current state: the joints' servo ctrl (29,) and their
+        damping (29,) in this backend's own model (its damper force is the joint friction)."""
+        d, ix = self.data, self.index
+        ctrl, damping = g1.motor_command(q_target, d.qpos[ix.joint_qpos], d.qvel[ix.joint_qvel])
+        d.ctrl[: g1.NUM_JOINTS] = ctrl
+        self.model.dof_damping[ix.joint_qvel] = damping
 
     def close(self) -> None:
         pass

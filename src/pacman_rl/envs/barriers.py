@@ -280,9 +280,15 @@ def link_points(table: LinkTable, frames: RobotFrames) -> tuple[torch.Tensor, to
     return pos, vel
 
 
-def threat_gate(in_flight: torch.Tensor, ball_vel_w: torch.Tensor, min_speed: float = MIN_BALL_SPEED) -> torch.Tensor:
-    """(N,) bool: a thrown ball is airborne (``in_flight`` (N,)) and moving faster than ``min_speed``."""
-    return in_flight.bool() & (ball_vel_w.norm(dim=-1) >= min_speed)
+def threat_gate(in_flight: torch.Tensor, ball_vel_w: torch.Tensor, min_speed: float = MIN_BALL_SPEED,
+                ball_rel_w: torch.Tensor | None = None, sensing_range: float = math.inf) -> torch.Tensor:
+    """(N,) bool: a thrown ball is live (``in_flight`` (N,)), its horizontal speed is at least
+    ``min_speed`` (the release's gate), and — where ``ball_rel_w`` (N, 3), the ball relative to the
+    pelvis, is given — it is within ``sensing_range``."""
+    gate = in_flight.bool() & (ball_vel_w[..., :2].norm(dim=-1) >= min_speed)
+    if ball_rel_w is not None:
+        gate = gate & (ball_rel_w.norm(dim=-1) <= sensing_range)
+    return gate
 
 
 # ---------------------------------------------------------------------------- Link-CBF

@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import mujoco
+import numpy as np
 import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
@@ -26,10 +28,10 @@ from pacman_rl.envs import barriers as B
 from pacman_rl.envs.launcher import Launcher, launch_state
 from pacman_rl.envs.perception import FRAME_SIZE, Perception
 from pacman_rl.robot import g1
-from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_to_matrix, rotate_inverse,
+from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_mul, quat_to_matrix, rotate_inverse,
                                  rotate_yaw_inverse, velocity_at, yaw_of, yaw_quat)
 from pacman_rl.sim.batched import BatchedSim
-from pacman_rl.sim.scene import BALL_PARK, build_model
+from pacman_rl.sim.scene import build_model
 
 PROPRIO_TERMS: tuple[tuple[str, int], ...] = (
     ("base_ang_vel", 3),
@@ -82,6 +84,33 @@ def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[i
     return layout
 
 
+TRIAL_STEPS = 120
+"""Control steps from a launch in which a hit or a fall fails the throw (2.4 s, SPEC §4); the
+benchmark's trial window and the training's learning-curve bookkeeping alike."""
+CURVE_COUNTS = ("curve/resolved", "curve/survived", "curve/hits", "curve/falls", "curve/throw_steps",
+                "curve/clearance_sum", "curve/barrier_sum")
+"""Per-step sums in ``extras["log"]`` that ``pacman-train`` turns into per-iteration rates."""
+
+
+def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,
+                 gain: float = 1.0, heading_gain: float = 1.5, limits=(0.5, 0.3, 0.8),
+                 max_speed: float = math.inf) -> torch.Tensor:
+    """(N, 3) body-frame twist (vx, vy, ωz) toward the station: proportional on the position error
+    (heading frame) and on the heading error, clipped per axis to ``limits`` and the linear part's
+    norm to ``max_speed``."""
+    err = home_xy - pos_xy
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    ex, ey = c * err[:, 0] + s * err[:, 1], -s * err[:, 0] + c * err[:, 1]
+    dyaw = torch.atan2(torch.sin(home_yaw - yaw), torch.cos(home_yaw - yaw))
+    cmd = torch.stack([gain * ex, gain * ey, heading_gain * dyaw], dim=-1)
+    lim = torch.tensor(limits, device=cmd.device, dtype=cmd.dtype)
+    cmd = torch.maximum(torch.minimum(cmd, lim), -lim)
+    if math.isfinite(max_speed):
+        speed = cmd[:, :2].norm(dim=-1, keepdim=True)
+        cmd = torch.cat([cmd[:, :2] * (max_speed / speed.clamp_min(max_speed)), cmd[:, 2:]], dim=-1)
+    return cmd
+
+
 def _clone_tree(tree):
     """Copies of the tensors of a nested dict (the captured step's outputs are overwritten in place)."""
     if isinstance(tree, dict):
@@ -104,6 +133,12 @@ def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: t
 class DodgeEnv(VecEnv):
     """N dodgeball worlds. ``freeze_robot=True`` holds every robot in its reset pose (the statue floor).
 
+    The training recipe is the release's (SPEC §7): a ball parked near the robot between throws,
+    the world mix (ball-free worlds; of the thrown-at worlds half stay in place with a zero command
+    and half walk home under a P-controller command), reference-state init from the motion clips,
+    pushes and physics/sensor randomisation, hits counted for any contact while the ball is live.
+    ``pacman-eval`` switches the mix, the init and the randomisation off (``eval_config``).
+
     On CUDA (``cuda_graph=True``) the whole control step — torch work and warp kernels — is captured
     as one CUDA graph at the third step and replayed from then on: the returned observations,
     rewards, dones and extras are then the same tensors every step, overwritten in place. Settings
@@ -118,7 +153,7 @@ class DodgeEnv(VecEnv):
         self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
         self.sim = BatchedSim(build_model(cfg.sim, gimbal=env.perception == "gimbal"), env.num_envs,
                               cfg.device, cfg.sim.substeps, cfg.sim.nconmax, cfg.sim.njmax,
-                              cfg.env.rewards.self_collision_force)
+                              cfg.env.rewards.self_collision_force, motor_model=cfg.sim.motor_model)
         self.device = self.sim.torch_device
         self.num_envs = env.num_envs
         self.num_actions = g1.NUM_JOINTS
@@ -148,26 +183,60 @@ class DodgeEnv(VecEnv):
         self._soft_lo, self._soft_hi = mid - half, mid + half
         self._robot_nq = ix.ball_qpos.start  # robot coordinates come first in qpos/qvel
         self._robot_nv = ix.ball_qvel.start
-        self._ball_parked = torch.tensor([*BALL_PARK, 1.0, 0.0, 0.0, 0.0], **f32)  # qpos of a ball out of play
+        self._park_offset = torch.tensor(env.throws.park_offset, **f32)
         bc = env.barriers
         self.link_table = B.LinkTable.from_model(self.sim.mj_model, ix, margin=bc.margin,
                                                  spacing=bc.point_spacing, device=dev)
         self._frames = B.robot_frames(self.sim, ix.root_body)
         self.joint_cbf: B.JointCBF | None = None
         """Joint-CBF of the last step's decision (joint_cbf modes)."""
+        self.link_cbf: B.LinkCBF | None = None
+        """Link-CBF of the last step's state (every mode: the reward row, the learning curves)."""
 
         self.actions = torch.zeros(n, self.num_actions, **f32)
         self.last_actions = torch.zeros_like(self.actions)
         self.commands = torch.zeros(n, 3, **f32)
+        """(N, 3) body-frame twist command (vx, vy, ωz) of the observation: the P-controller's in
+        walk-home worlds, zero elsewhere (the walk env and the deployment regime set their own)."""
         self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
         self.home_xy = torch.zeros(n, 2, **f32)
+        self.home_yaw = torch.zeros(n, **f32)
+        self.home_world = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) this episode walks home after displacements (``env.home``)."""
         self.collapse_time = torch.zeros(n, **f32)
         self.reset_qpos = self.sim.default_qpos.expand(n, -1).clone()
+        self.motions = None
+        if env.reference_init > 0:
+            from pacman_rl.motions.features import load_motion_library
+
+            self.motions = load_motion_library(cfg.train.motion_dir or None, dev)
+
+        rc = env.randomization
+        self.randomize = rc.enabled
+        """Physics and proprioceptive randomisation of ``env.randomization`` (training only)."""
+        self.encoder_bias = torch.zeros(n, self.num_actions, **f32)
+        """(N, 29) this episode's joint-angle reading error, rad (0 without randomisation)."""
+        self.push_timer = torch.full((n,), math.inf, **f32)
+        self._foot_geoms = torch.as_tensor(np.concatenate(ix.foot_geoms), device=dev)
+        self._torso = int(mujoco.mj_name2id(self.sim.mj_model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY))
+        self._torso_ipos = self.sim.body_ipos[0, self._torso].clone()
+        self._foot_friction = self.sim.geom_friction[0, self._foot_geoms, 0].clone()
+        f = lambda v: torch.tensor(v, **f32)  # noqa: E731
+        self._push_lin, self._push_ang, self._com_offset = f(rc.push_lin_vel), f(rc.push_ang_vel), f(rc.torso_com_offset)
+
+        self.trial_open = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) the latest throw's trial is still open (no hit, no fall, inside ``TRIAL_STEPS``)."""
+        self.trial_steps = torch.zeros(n, dtype=torch.long, device=dev)
+        self._ball_vel_prev = torch.zeros(n, 3, **f32)
         self._proprio_terms = proprio_terms(env.perception)
         nframe = sum(d for _, d in self._proprio_terms)
         self._history = torch.zeros(n, env.history, nframe, **f32)
         self._history_perm = self._term_major_permutation(self._proprio_terms, env.history).to(dev)
-        self._reward_terms = self._reward_table()
+        self.teacher_obs = bool(cfg.train.teacher)
+        """Add the ``teacher`` observation group: the state oracle's actor observation (390 values)."""
+        self._teacher_frame = sum(d for _, d in PROPRIO_TERMS)  # the gimbal angle comes last: leave it out
+        self._teacher_perm = self._term_major_permutation(PROPRIO_TERMS, env.history).to(dev)
+        self._reward_terms = {name: row for name, row in self._reward_table().items() if row[0] != 0}
         self.episode_sums = {name: torch.zeros(n, **f32) for name in self._reward_terms}
 
         self.last_hit = torch.zeros(n, dtype=torch.bool, device=dev)
@@ -276,6 +345,7 @@ class DodgeEnv(VecEnv):
         everyone = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         self._reset(everyone)
         self.sim.forward()
+        self._update_commands(everyone)
         self.perception.update(everyone, self.launcher.in_flight)
         self._obs = self._observations(everyone)
         return self.get_observations()
@@ -293,6 +363,8 @@ class DodgeEnv(VecEnv):
         lau.flight_time.copy_(torch.where(mask, throws.flight_time, lau.flight_time))
         lau.up.copy_(torch.where(mask, throws.up, lau.up))
         lau.throws_fired += mask.long()
+        self.trial_open |= mask
+        self.trial_steps.masked_fill_(mask, 0)
         self.sim.forward()
 
     def set_throw_schedule(self, throws, delays: torch.Tensor) -> None:
@@ -308,22 +380,30 @@ class DodgeEnv(VecEnv):
         q_target = self.default_joint_pos + self.action_scale * self.actions
         if self.freeze_robot:
             self._hold_reset_pose()
-        ctrl = sim.ctrl.clone()
+        ctrl = sim.target.clone()  # the gimbal's column keeps its target
         ctrl[:, : self.num_actions] = q_target
-        if self.cfg.env.barrier in ("joint_cbf", "joint_cbf_filter"):
+        barrier = self.cfg.env.barrier
+        if barrier in ("joint_cbf", "joint_cbf_filter"):
             self.joint_cbf = self._joint_cbf(q_target)
-            if self.cfg.env.barrier == "joint_cbf_filter":  # evaluation only: execute q + v*·Δt
+            # joint_cbf_filter (evaluation) always executes q + v*·Δt; joint_cbf while training too,
+            # as the release does (``barriers.filter_in_training``)
+            if barrier == "joint_cbf_filter" or self.cfg.env.barriers.filter_in_training:
                 ctrl[:, : self.num_actions] = self.joint_cbf.target
+        if self.randomize and not self.freeze_robot:
+            self._push()
         self.perception.aim(sim.qpos[:, ix.ball_qpos][:, :3], self.launcher.in_flight, ctrl)
         sim.step(ctrl)
         self.episode_length_buf += 1
 
         st = self._state()
-        in_flight = self.launcher.in_flight.clone()
-        hit = in_flight & sim.ball_hit.bool()
+        live = self.launcher.in_flight.clone()
+        # a hit: any contact of the live ball with the robot (also after a bounce), or a velocity
+        # jump of the ball that no floor contact explains (a contact the list missed)
+        jump = (st["ball_vel_w"] - self._ball_vel_prev).norm(dim=-1) > self.cfg.env.throws.hit_velocity_jump
+        hit = live & (sim.ball_hit.bool() | (jump & ~sim.ball_floor.bool()))
+        self.link_cbf = self._link_cbf(st, live)
         fire, pos_w, vel_w, radius, park = self.launcher.update(
-            st["ball_pos_w"], sim.ball_floor.bool(), st["pelvis_pos_w"][:, :2], st["yaw"],
-            st["base_lin_vel_w"][:, :2], self.physics_dt)
+            st["ball_pos_w"], st["pelvis_pos_w"][:, :2], st["yaw"], st["base_lin_vel_w"][:, :2], self.physics_dt)
 
         # terminations
         fall, collapse_time = fall_state(st["pelvis_pos_w"][:, 2], projected_gravity(st["quat"]),
@@ -333,19 +413,21 @@ class DodgeEnv(VecEnv):
         terminated = ((hit & self.terminate_on_hit) | fall) & ~nan
         time_out = (self.episode_length_buf >= self.max_episode_length) | nan
 
-        reward = self._rewards(st, in_flight, fall)
+        reward = self._rewards(st, live, fall)
         self.last_hit.copy_(hit)
         self.last_fall.copy_(fall & ~nan)
         self.last_flight_end.copy_(self.launcher.ended)
 
         # ball writes: launches and parked balls (flight ended), then auto-reset
         done = terminated | time_out
+        curve = self._trials(hit, fall & ~nan, fire & ~done, done, live)
         self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
-        extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done)}
+        extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done, curve)}
         if self.amp:
             extras["amp_next"] = self._amp_observation()  # s′ before auto-reset
         self._reset(done)
         sim.forward()
+        self._update_commands(done)
         self.perception.update(done, self.launcher.in_flight)
         self._obs = self._observations(done)
         return self._obs, reward, done, extras
@@ -359,16 +441,63 @@ class DodgeEnv(VecEnv):
         self.sim.qpos.copy_(qpos)
         self.sim.qvel.copy_(qvel)
 
-    def _threat(self, st: dict, in_flight: torch.Tensor):
+    def _push(self) -> None:
+        """Random pelvis velocity kicks in the worlds whose push timer ran out (``env.randomization``)."""
+        rc, n = self.cfg.env.randomization, self.num_envs
+        self.push_timer -= self.dt
+        kick = (self.push_timer <= 0).unsqueeze(-1)
+        u = 2 * torch.rand(n, 6, generator=self.gen, device=self.device) - 1
+        qvel = self.sim.qvel.clone()
+        ang_b = rotate_inverse(self.sim.qpos[:, 3:7], u[:, 3:] * self._push_ang)  # world Δω → body frame
+        qvel[:, 0:3] += torch.where(kick, u[:, :3] * self._push_lin, torch.zeros_like(ang_b))
+        qvel[:, 3:6] += torch.where(kick, ang_b, torch.zeros_like(ang_b))
+        self.sim.qvel.copy_(qvel)
+        self.push_timer.copy_(torch.where(kick.squeeze(-1), self._uniform(rc.push_interval), self.push_timer))
+
+    def _uniform(self, rng: tuple[float, float], *shape: int) -> torch.Tensor:
+        lo, hi = rng
+        return lo + (hi - lo) * torch.rand(self.num_envs, *shape, generator=self.gen, device=self.device)
+
+    def _update_commands(self, reset: torch.Tensor) -> None:
+        """Walk-home worlds: the P-controller twist toward home and the home heading (``env.home``);
+        zero elsewhere. With no walk-home worlds the commands are left as set (the deployment
+        regime's go-to controller writes them)."""
+        hc = self.cfg.env.home
+        if hc.fraction <= 0:
+            return
+        st = self._state()
+        cmd = goto_command(st["pelvis_pos_w"][:, :2], st["yaw"], self.home_xy, self.home_yaw, hc.kp, hc.kp,
+                           (math.inf, math.inf, hc.max_ang_vel), hc.max_lin_vel)
+        self.commands.copy_(torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd)))
+
+    def _trials(self, hit, fall, fire, done, live) -> dict[str, torch.Tensor]:
+        """Learning-curve bookkeeping: each throw's trial runs from its launch until a hit, a fall or
+        ``TRIAL_STEPS`` control steps (survived); one still open when the next throw comes is
+        survived too, one cut by a time-out is dropped. Returns this step's per-world counts."""
+        open_ = self.trial_open
+        steps = self.trial_steps + open_.long()
+        hits = open_ & hit
+        falls = open_ & fall & ~hit
+        survived = open_ & ~hits & ~falls & ((steps >= TRIAL_STEPS) | fire)
+        resolved = hits | falls | survived
+        self.trial_open.copy_((open_ & ~resolved & ~done) | fire)
+        self.trial_steps.copy_(torch.where(fire, torch.zeros_like(steps), steps))
+        lc = self.link_cbf
+        return {"curve/resolved": resolved, "curve/survived": survived, "curve/hits": hits, "curve/falls": falls,
+                "curve/throw_steps": live, "curve/clearance_sum": torch.where(live, lc.h.min(dim=-1).values, 0.0),
+                "curve/barrier_sum": torch.where(live, lc.r_clear, 0.0)}
+
+    def _threat(self, st: dict, in_flight: torch.Tensor, sensing_range: float = math.inf):
         """Link points (N, P, 3) ×2 and the barrier gate (N,) for the current state."""
         pos, vel = B.link_points(self.link_table, self._frames)
-        gate = B.threat_gate(in_flight, st["ball_vel_w"], self.cfg.env.barriers.min_ball_speed)
+        gate = B.threat_gate(in_flight, st["ball_vel_w"], self.cfg.env.barriers.min_ball_speed,
+                             st["ball_pos_w"] - st["pelvis_pos_w"], sensing_range)
         return pos, vel, gate
 
     def _joint_cbf(self, q_target: torch.Tensor) -> B.JointCBF:
         """The Joint-CBF of the state the policy acted on, for its target ``q_target`` (N, 29)."""
         st, bc = self._state(), self.cfg.env.barriers
-        pos, vel, gate = self._threat(st, self.launcher.in_flight)
+        pos, vel, gate = self._threat(st, self.launcher.in_flight, bc.sensing_range)
         return B.joint_cbf(self.link_table, self._frames, pos, vel, st["ball_pos_w"], st["ball_vel_w"],
                            self.sim.ball_radius, gate, st["joint_pos"], q_target, self.dt,
                            alpha=bc.joint_alpha, d_buf=bc.buffer, delta_max=bc.urgency_max,
@@ -380,14 +509,20 @@ class DodgeEnv(VecEnv):
         return B.link_cbf(st["ball_pos_w"], st["ball_vel_w"], self.sim.ball_radius, pos, vel,
                           self.link_table.radius, gate, alpha=bc.link_alpha, clip=bc.link_clip)
 
+    def _park_qpos(self, home_xy: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+        """(N, 7) qpos of a ball out of play: home + ``throws.park_offset``, lying on the floor."""
+        off = self._park_offset
+        z = torch.clamp(radius, min=float(off[2])).unsqueeze(-1)  # (N, 1)
+        quat = torch.tensor([1.0, 0.0, 0.0, 0.0], device=self.device).expand(home_xy.shape[0], 4)
+        return torch.cat([home_xy + off[:2], z, quat], dim=-1)
+
     def _write_ball(self, fire, pos_w, vel_w, radius, park) -> None:
         ix = self.sim.index
         qpos, qvel = self.sim.qpos.clone(), self.sim.qvel.clone()
-        b = ix.ball_qpos.start
-        parked = self._ball_parked
-        launch_q = torch.cat([pos_w, parked[3:].expand_as(qpos[:, b + 3 : b + 7])], dim=-1)
+        parked = self._park_qpos(self.home_xy, self.sim.ball_radius)
+        launch_q = torch.cat([pos_w, parked[:, 3:]], dim=-1)
         ball_q = torch.where(fire.unsqueeze(-1), launch_q, qpos[:, ix.ball_qpos])
-        ball_q = torch.where(park.unsqueeze(-1), parked.expand_as(ball_q), ball_q)
+        ball_q = torch.where(park.unsqueeze(-1), parked, ball_q)
         v = ix.ball_qvel.start
         ball_v = torch.where(fire.unsqueeze(-1), torch.cat([vel_w, torch.zeros_like(vel_w)], -1), qvel[:, ix.ball_qvel])
         ball_v = torch.where(park.unsqueeze(-1), torch.zeros_like(ball_v), ball_v)
@@ -396,32 +531,82 @@ class DodgeEnv(VecEnv):
         self.sim.qpos.copy_(qpos)
         self.sim.qvel.copy_(qvel)
         self.sim.set_ball_radius(fire, radius)
+        self._ball_vel_prev.copy_(ball_v[:, :3])
 
     def _reset(self, mask: torch.Tensor) -> None:
-        """Masked in-place reset: default stand, random heading, small joint noise, ball parked."""
-        env, n = self.cfg.env, self.num_envs
+        """Masked in-place reset: a random heading, and the default stand (small joint noise) or a
+        random motion-clip frame (``env.reference_init``); the ball parked; this episode's world
+        type (ball-free / stay / walk home) and randomisation drawn."""
+        env, n, dev = self.cfg.env, self.num_envs, self.device
         qpos = self.sim.default_qpos.expand(n, -1).clone()
-        if env.reset_yaw:
-            yaw = (2 * torch.rand(n, generator=self.gen, device=self.device) - 1) * torch.pi
-            qpos[:, 3:7] = yaw_quat(yaw)
-        noise = (2 * torch.rand(n, self.num_actions, generator=self.gen, device=self.device) - 1)
-        qpos[:, self._jq] += env.reset_joint_noise * noise
         qvel = torch.zeros_like(self.sim.qvel)
+        yaw = torch.zeros(n, device=dev)
+        if env.reset_yaw:
+            yaw = (2 * torch.rand(n, generator=self.gen, device=dev) - 1) * torch.pi
+        qpos[:, 3:7] = yaw_quat(yaw)
+        noise = (2 * torch.rand(n, self.num_actions, generator=self.gen, device=dev) - 1)
+        qpos[:, self._jq] += env.reset_joint_noise * noise
+        if self.motions is not None:
+            self._reference_state(qpos, qvel, yaw, torch.rand(n, generator=self.gen, device=dev) < env.reference_init)
+        home_xy = qpos[:, :2]
+        qpos[:, self.sim.index.ball_qpos] = self._park_qpos(home_xy, self.sim.ball_radius)
         self.sim.write_state(mask, qpos, qvel)
-        self.reset_qpos.copy_(torch.where(mask.unsqueeze(-1), qpos, self.reset_qpos))
-        self.home_xy.copy_(torch.where(mask.unsqueeze(-1), qpos[:, :2], self.home_xy))
+        m1 = mask.unsqueeze(-1)
+        self.reset_qpos.copy_(torch.where(m1, qpos, self.reset_qpos))
+        self.home_xy.copy_(torch.where(m1, home_xy, self.home_xy))
+        self.home_yaw.copy_(torch.where(mask, yaw, self.home_yaw))
         for buf in (self.actions, self.last_actions):
-            buf.masked_fill_(mask.unsqueeze(-1), 0.0)
+            buf.masked_fill_(m1, 0.0)
         self.episode_length_buf.masked_fill_(mask, 0)
         self.collapse_time.masked_fill_(mask, 0.0)
+        self.trial_open.masked_fill_(mask, False)
+        self.trial_steps.masked_fill_(mask, 0)
+        self._ball_vel_prev.masked_fill_(m1, 0.0)
         for s in self.episode_sums.values():
             s.masked_fill_(mask, 0.0)
         self.launcher.reset(mask)
+        home = ~self.launcher.standing & (torch.rand(n, generator=self.gen, device=dev) < env.home.fraction)
+        self.home_world.copy_(torch.where(mask, home, self.home_world))
+        if self.randomize:
+            self._randomize_episode(mask)
+
+    def _reference_state(self, qpos, qvel, yaw, use) -> None:
+        """Overwrite the robot part of ``qpos``/``qvel`` (N, ·) with random motion-clip frames where
+        ``use`` (N,): joint angles and velocities, root height, tilt and velocities, the clip's
+        heading turned to ``yaw`` (N,)."""
+        ref = self.motions.sample_states(self.num_envs, self.gen)
+        turn = yaw_quat(yaw - yaw_of(ref["root_quat"]))
+        quat = quat_mul(turn, ref["root_quat"])
+        lin_w = quat_to_matrix(turn) @ ref["root_lin_vel_w"].unsqueeze(-1)
+        ang_b = rotate_inverse(ref["root_quat"], ref["root_ang_vel_w"])  # a heading turn leaves it unchanged
+        u = use.unsqueeze(-1)
+        qpos[:, 2:3] = torch.where(u, ref["root_height"].unsqueeze(-1), qpos[:, 2:3])
+        qpos[:, 3:7] = torch.where(u, quat, qpos[:, 3:7])
+        qpos[:, self._jq] = torch.where(u, ref["joint_pos"], qpos[:, self._jq])
+        qvel[:, 0:3] = torch.where(u, lin_w.squeeze(-1), qvel[:, 0:3])
+        qvel[:, 3:6] = torch.where(u, ang_b, qvel[:, 3:6])
+        qvel[:, self._jv] = torch.where(u, ref["joint_vel"], qvel[:, self._jv])
+
+    def _randomize_episode(self, mask: torch.Tensor) -> None:
+        """Per-episode draws of ``env.randomization``: encoder bias, foot friction, torso com offset,
+        the first push time."""
+        rc, n = self.cfg.env.randomization, self.num_envs
+        m1 = mask.unsqueeze(-1)
+        bias = rc.encoder_bias * (2 * torch.rand(n, self.num_actions, generator=self.gen, device=self.device) - 1)
+        self.encoder_bias.copy_(torch.where(m1, bias, self.encoder_bias))
+        self.push_timer.copy_(torch.where(mask, self._uniform(rc.push_interval), self.push_timer))
+        friction = self.sim.geom_friction[:, self._foot_geoms, 0]  # (N, G)
+        draw = self._uniform(rc.foot_friction).unsqueeze(-1).expand_as(friction)
+        self.sim.geom_friction[:, self._foot_geoms, 0] = torch.where(m1, draw, friction)
+        offset = self._com_offset * (2 * torch.rand(n, 3, generator=self.gen, device=self.device) - 1)
+        ipos = self.sim.body_ipos[:, self._torso]
+        ipos.copy_(torch.where(m1, self._torso_ipos + offset, ipos))
 
     # ------------------------------------------------------------------ rewards
 
     def _reward_table(self):
-        """name → (weight, term(state) → (N,)). One entry per implemented row of SPEC §7."""
+        """name → (weight, term(state) → (N,)). One entry per row of SPEC §7; rows of weight 0 are
+        dropped when the table is built."""
         w = self.cfg.env.rewards
         rc = self.cfg.env.rewards
         env = self.cfg.env
@@ -443,16 +628,21 @@ class DodgeEnv(VecEnv):
             "joint_limit": (w.joint_limit, lambda s: R.joint_limit_violation(
                 s["joint_pos"], self._soft_lo, self._soft_hi)),
             "action_rate": (w.action_rate, lambda s: R.action_rate(self.actions, self.last_actions)),
-            "foot_slip": (w.foot_slip, lambda s: R.foot_slip(
+            "foot_slip": (w.foot_slip, lambda s: (self.commands.norm(dim=-1) > rc.foot_slip_command) * R.foot_slip(
                 self.sim.foot_contact.bool(), self._body_lin_vel_w(self._feet)[..., :2])),
             "self_collision": (w.self_collision, lambda s: R.self_collision(self.sim.self_contacts)),
         }
-        if env.barrier == "link_cbf":
-            table["link_cbf"] = (w.link_cbf, lambda s: self._link_cbf(s, s["throw"]).r_clear)
+        if env.home.fraction > 0:  # the walk-home worlds track their command
+            table["track_lin_vel"] = (w.track_lin_vel, lambda s: self.home_world * R.track_lin_vel(
+                self.commands, rotate_inverse(s["quat"], s["base_lin_vel_w"]), 1.0))
+            table["track_ang_vel"] = (w.track_ang_vel, lambda s: self.home_world * R.track_ang_vel(
+                self.commands, s["base_ang_vel_b"], math.pi**2))
+        if env.barrier in ("link_cbf", "joint_cbf", "joint_cbf_filter"):  # joint_cbf keeps the Link-CBF row
+            table["link_cbf"] = (w.link_cbf, lambda s: self.link_cbf.r_clear)
         if env.barrier in ("joint_cbf", "joint_cbf_filter"):
             table["joint_cbf_correction"] = (w.joint_cbf_correction, lambda s: self.joint_cbf.r_correction)
             table["joint_cbf_buffer"] = (w.joint_cbf_buffer, lambda s: self.joint_cbf.r_buffer)
-        # The AMP style row joins this table with the training issue.
+        # The AMP style row is added by the algorithm (rl/amp.py), not × dt.
         return table
 
     def _rewards(self, st: dict, throw: torch.Tensor, fall: torch.Tensor) -> torch.Tensor:
@@ -466,7 +656,7 @@ class DodgeEnv(VecEnv):
             total += value
         return total
 
-    def _log(self, hit, fall, fire, nan, done) -> dict[str, torch.Tensor]:
+    def _log(self, hit, fall, fire, nan, done, curve) -> dict[str, torch.Tensor]:
         log = {
             "dodge/hit_rate": hit.float().mean(),
             "dodge/fall_rate": fall.float().mean(),
@@ -474,6 +664,7 @@ class DodgeEnv(VecEnv):
             "dodge/ball_in_flight": self.launcher.in_flight.float().mean(),
             "dodge/nan_resets": nan.float().sum(),
         }
+        log.update({k: v.float().sum() for k, v in curve.items()})
         n_done = done.float().sum().clamp(min=1.0)
         for name, s in self.episode_sums.items():
             log[f"episode_reward/{name}"] = (s * done).sum() / n_done  # mean over episodes ending now
@@ -487,8 +678,16 @@ class DodgeEnv(VecEnv):
     # ------------------------------------------------------------------ observations
 
     def _proprio_frame(self, st: dict) -> torch.Tensor:
+        """(N, 96 [+1]) one proprioceptive frame as the robot reads it: encoder bias and
+        observation noise added under randomisation."""
         terms = [st["base_ang_vel_b"], projected_gravity(st["quat"]), self.commands,
-                 st["joint_pos"] - self.default_joint_pos, st["joint_vel"], self.actions]
+                 st["joint_pos"] - self.default_joint_pos + self.encoder_bias, st["joint_vel"], self.actions]
+        if self.randomize:
+            rc = self.cfg.env.randomization
+            for k, scale in ((0, rc.noise_ang_vel), (1, rc.noise_gravity), (3, rc.noise_joint_pos),
+                             (4, rc.noise_joint_vel)):
+                noise = 2 * torch.rand(terms[k].shape, generator=self.gen, device=self.device) - 1
+                terms[k] = terms[k] + scale * noise
         if self.perception.mode == "gimbal":
             terms.append(self.perception.gimbal_angle())
         return torch.cat(terms, dim=-1)
@@ -508,6 +707,9 @@ class DodgeEnv(VecEnv):
         groups = {"actor": actor, "critic": critic}
         if self.amp:
             groups["amp"] = self._amp_observation()
+        if self.teacher_obs:  # what a state-oracle teacher sees of the same worlds (distillation)
+            state_proprio = self._history[..., : self._teacher_frame].reshape(self.num_envs, -1)[:, self._teacher_perm]
+            groups["teacher"] = torch.cat([state_proprio, ball_pos_h, ball_vel_h], dim=-1)
         return TensorDict(groups, batch_size=[self.num_envs], device=self.device)
 
     def _amp_observation(self) -> torch.Tensor:

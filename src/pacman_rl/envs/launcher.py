@@ -157,10 +157,14 @@ def launch_state(throws: Throws, base_xy: torch.Tensor, yaw: torch.Tensor, lead_
 class Launcher:
     """Per-world throw timers and flights for N worlds.
 
-    Random mode draws throws from ``cfg`` on a timer (1–4 s after the previous ball landed or left),
-    with ``standing_fraction`` of worlds ball-free for the whole episode. ``set_schedule`` switches
-    to replay: world i fires throws[i, k] after delays[i, k] seconds, then no more. State tensors are
-    updated in place (their storage never changes), so a step can be captured as a CUDA graph.
+    Random mode draws throws from ``cfg`` on a timer re-armed at each launch (the next throw comes
+    1–4 s after the previous one was launched, as in the release), with ``standing_fraction`` of
+    worlds ball-free for the whole episode. A ball is *live* (``in_flight``) from its launch until
+    ``max_flight`` s have passed, it left play (15 m away), or the next throw replaced it: any
+    contact with the robot while live is a hit, also after a bounce. ``set_schedule`` switches to
+    replay: world i fires throws[i, k] after delays[i, k] seconds, counted from the end of the
+    previous flight, then no more. State tensors are updated in place (their storage never
+    changes), so a step can be captured as a CUDA graph.
     """
 
     def __init__(self, cfg: ThrowCfg, num_worlds: int, device, gen: torch.Generator, control_dt: float):
@@ -171,7 +175,7 @@ class Launcher:
         self.dt = control_dt
         z = lambda dtype=torch.float32: torch.zeros(num_worlds, dtype=dtype, device=device)  # noqa: E731
         self.in_flight = z(torch.bool)
-        """(N,) a thrown ball is airborne and in play."""
+        """(N,) a thrown ball is live (in play)."""
         self.standing = z(torch.bool)
         """(N,) ball-free standing world for this episode."""
         self.timer = z()
@@ -183,7 +187,7 @@ class Launcher:
         self.launched = z(torch.bool)
         """(N,) a throw was launched during the last update."""
         self.ended = z(torch.bool)
-        """(N,) a flight ended during the last update."""
+        """(N,) a flight ended during the last update (time up, out of play, or replaced)."""
         self.aim_w = torch.zeros(num_worlds, 3, device=device)
         """(N, 3) world aim point of the current/last throw."""
         self.flight_time = z()
@@ -237,26 +241,32 @@ class Launcher:
         self.standing.copy_(torch.where(mask, standing, self.standing))
         self.timer.copy_(self._draw_timer(mask))
 
-    def update(self, ball_pos_w: torch.Tensor, ball_floor: torch.Tensor, base_xy: torch.Tensor,
-               yaw: torch.Tensor, base_vel_xy: torch.Tensor, physics_dt: float):
-        """Advance timers by one control step after physics.
+    def update(self, ball_pos_w: torch.Tensor, base_xy: torch.Tensor, yaw: torch.Tensor,
+               base_vel_xy: torch.Tensor, physics_dt: float):
+        """Advance timers and flights by one control step after physics.
 
-        Returns ``(launch_mask, pos_w, vel_w, radius, park_mask)``: the worlds to (re)write the ball of.
-        Ends a flight when the ball touched the floor, left play (too far) or flew too long.
+        Returns ``(launch_mask, pos_w, vel_w, radius, park_mask)``: the worlds to (re)write the ball
+        of — launched now, or parked (flight over, no new launch).
         """
         self.flight_elapsed.copy_(torch.where(self.in_flight, self.flight_elapsed + self.dt, self.flight_elapsed))
         far = torch.linalg.norm(ball_pos_w[:, :2] - base_xy, dim=-1) > 15.0
-        end = self.in_flight & (ball_floor | far | (self.flight_elapsed > self.cfg.max_flight))
+        end = self.in_flight & (far | (self.flight_elapsed > self.cfg.max_flight))
         self.in_flight &= ~end
-        self._next += end.long()
-        self.timer.copy_(self._draw_timer(end))
+        replay = self._schedule is not None  # host-side mode, fixed between set_schedule calls
+        if replay:  # delay k counts from the end of flight k − 1
+            self._next += end.long()
+            self.timer.copy_(self._draw_timer(end))
+            waiting = ~self.in_flight & ~self.standing & ~end
+        else:  # the timer runs from one launch to the next, ball live or not
+            waiting = ~self.standing
+        self.timer.copy_(torch.where(waiting, self.timer - self.dt, self.timer))
+        fire = waiting & (self.timer < 0.5 * self.dt)  # the control step nearest the delay
+        end = end | (fire & self.in_flight)  # a live ball replaced by the next throw
+        if not replay:
+            self.timer.copy_(self._draw_timer(fire))
         self.ended.copy_(end)
-
-        waiting = ~self.in_flight & ~self.standing
-        self.timer.copy_(torch.where(waiting & ~end, self.timer - self.dt, self.timer))
-        fire = waiting & ~end & (self.timer < 0.5 * self.dt)  # the control step nearest the delay
         throws = self._next_throws()
-        lead = base_vel_xy if (self.cfg.velocity_lead and self._schedule is None) else None
+        lead = base_vel_xy if (self.cfg.velocity_lead and not replay) else None
         pos_w, vel_w, aim_w = launch_state(throws, base_xy, yaw, lead, physics_dt)
         m3 = fire.unsqueeze(-1)
         self.aim_w.copy_(torch.where(m3, aim_w, self.aim_w))
@@ -266,4 +276,4 @@ class Launcher:
         self.flight_elapsed.masked_fill_(fire, 0.0)
         self.throws_fired += fire.long()
         self.launched.copy_(fire)
-        return fire, pos_w, vel_w, throws.radius, end
+        return fire, pos_w, vel_w, throws.radius, end & ~fire

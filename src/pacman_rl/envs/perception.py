@@ -63,7 +63,11 @@ def pool_low_percentile(depth: torch.Tensor, factor: int, percentile: float) -> 
 
 
 def normalize_depth(depth: torch.Tensor, near: float, far: float) -> torch.Tensor:
-    """(clip(d, near, far) − near) / (far − near): ball pixels < 1, empty pixels exactly 1."""
+    """(clip(d, near, far) − near) / (far − near): ball pixels < 1, empty pixels exactly 1.
+
+    A reading below the near plane is no return (a stereo camera cannot range it): it reads far.
+    """
+    depth = torch.where(depth < near, torch.full_like(depth, far), depth)
     return (depth.clamp(near, far) - near) / (far - near)
 
 
@@ -71,7 +75,8 @@ def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: to
     """Sim-to-real corruption of (N, 9, 16) masked depth in metres; each knob touches only its part.
 
     - edge flicker: pixels bordering the ball take the nearest neighbouring ball depth;
-    - depth jitter: Gaussian noise on ball pixels;
+    - depth offset and jitter: one uniform offset per frame plus Gaussian noise per pixel, on ball
+      pixels;
     - pixel dropout: ball pixels read empty;
     - whole-ball dropout: the entire frame reads empty.
     """
@@ -84,8 +89,10 @@ def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: to
         neighbour = -F.max_pool2d(-ball_depth.unsqueeze(1), 3, stride=1, padding=1).squeeze(1)
         flip = border & (torch.rand(depth.shape, generator=gen, device=depth.device) < cfg.edge_flicker)
         out = torch.where(flip, neighbour, out)
-    if cfg.depth_jitter > 0:
-        noise = cfg.depth_jitter * torch.randn(depth.shape, generator=gen, device=depth.device)
+    if cfg.depth_jitter > 0 or cfg.depth_offset > 0:
+        n = depth.shape[0]
+        offset = cfg.depth_offset * (2 * torch.rand(n, 1, 1, generator=gen, device=depth.device) - 1)
+        noise = offset + cfg.depth_jitter * torch.randn(depth.shape, generator=gen, device=depth.device)
         out = torch.where(ball, (out + noise).clamp(max=far - 1e-4), out)
     if cfg.pixel_dropout > 0:
         drop = ball & (torch.rand(depth.shape, generator=gen, device=depth.device) < cfg.pixel_dropout)
@@ -94,6 +101,27 @@ def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: to
         gone = torch.rand(depth.shape[0], generator=gen, device=depth.device) < cfg.ball_dropout
         out = torch.where(gone.view(-1, 1, 1), torch.full_like(out, far), out)
     return out
+
+
+def clutter_frames(n: int, cfg: PerceptionCfg, gen: torch.Generator, device) -> torch.Tensor:
+    """(n, 9, 16) static clutter, metres: in ``clutter_fraction`` of the worlds one rectangular
+    blob (sides of ``clutter_size`` pixels, at one depth of ``clutter_depth``) at a random place;
+    the far plane everywhere else. A false segment that does not move, which the policy must
+    learn to ignore; drawn per episode."""
+    u = torch.rand(n, 6, generator=gen, device=device)
+    lo, hi = cfg.clutter_size
+    w = (lo + (u[:, 0] * (hi - lo + 1)).floor()).clamp(max=hi)
+    h = (lo + (u[:, 1] * (hi - lo + 1)).floor()).clamp(max=hi)
+    x0 = (u[:, 2] * (FRAME_W - w + 1)).floor()
+    y0 = (u[:, 3] * (FRAME_H - h + 1)).floor()
+    d0, d1 = cfg.clutter_depth
+    depth = d0 + (d1 - d0) * u[:, 4]
+    present = u[:, 5] < cfg.clutter_fraction
+    xs = torch.arange(FRAME_W, device=device).view(1, 1, -1)
+    ys = torch.arange(FRAME_H, device=device).view(1, -1, 1)
+    col = lambda v: v.view(-1, 1, 1)  # noqa: E731
+    inside = (xs >= col(x0)) & (xs < col(x0 + w)) & (ys >= col(y0)) & (ys < col(y0 + h)) & col(present)
+    return torch.where(inside, col(depth).expand(-1, FRAME_H, FRAME_W), torch.full_like(inside, cfg.far, dtype=torch.float32))
 
 
 class FrameStack:
@@ -195,6 +223,8 @@ class Perception:
             self.stack = FrameStack(n, cfg.camera.frame_offsets, FRAME_SIZE, sim.torch_device)
             self.frame_m = torch.full((n, FRAME_H, FRAME_W), cfg.camera.far, device=sim.torch_device)
             """(N, 9, 16) the latest clean masked depth, metres."""
+            self.clutter = torch.full_like(self.frame_m, cfg.camera.far)
+            """(N, 9, 16) this episode's static clutter, metres (far where none; training only)."""
         if self.mode == "gimbal":
             if sim.index.gimbal_qpos is None:
                 raise ValueError("perception=gimbal needs the scene built with gimbal=True")
@@ -222,14 +252,20 @@ class Perception:
                                                    ball_pos_w, active, self.sim_cfg, self._mount_t)
 
     def update(self, reset: torch.Tensor, in_flight: torch.Tensor) -> None:
-        """After the step's state is final: render, corrupt (training), normalise, push the frame."""
+        """After the step's state is final: render, corrupt (training), normalise, push the frame.
+        Worlds in ``reset`` start a new episode: new clutter, every stacked frame this one."""
         if not self.uses_camera:
             self.visible.copy_(in_flight)
             return
         clean = self.camera.render()
         self.frame_m.copy_(clean)
         self.visible.copy_((clean < self.cfg.far).flatten(1).any(-1))
-        seen = randomize_depth(clean, self.cfg.far, self.cfg, self.gen) if self.randomize else clean
+        seen = clean
+        if self.randomize:
+            if self.cfg.clutter_fraction > 0:
+                fresh = clutter_frames(clean.shape[0], self.cfg, self.gen, clean.device)
+                self.clutter.copy_(torch.where(reset.view(-1, 1, 1), fresh, self.clutter))
+            seen = torch.minimum(randomize_depth(clean, self.cfg.far, self.cfg, self.gen), self.clutter)
         frame = normalize_depth(seen, self.cfg.near, self.cfg.far).reshape(clean.shape[0], -1)
         self.stack.push(frame, reset)
 

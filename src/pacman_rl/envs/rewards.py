@@ -63,6 +63,16 @@ def foot_slip(foot_contact: torch.Tensor, foot_vel_xy: torch.Tensor) -> torch.Te
     return (foot_contact.float() * foot_vel_xy.square().sum(-1)).sum(-1)
 
 
+def track_lin_vel(command: torch.Tensor, base_lin_vel_b: torch.Tensor, sigma: float) -> torch.Tensor:
+    """exp(−‖v*_xy − v_xy‖² / σ), body frame: (N, 3) command (vx, vy, ωz), (N, 3) velocity."""
+    return torch.exp(-(command[:, :2] - base_lin_vel_b[:, :2]).square().sum(-1) / sigma)
+
+
+def track_ang_vel(command: torch.Tensor, base_ang_vel_b: torch.Tensor, sigma: float) -> torch.Tensor:
+    """exp(−(ω*_z − ω_z)² / σ)."""
+    return torch.exp(-(command[:, 2] - base_ang_vel_b[:, 2]).square() / sigma)
+
+
 def self_collision(self_contacts: torch.Tensor) -> torch.Tensor:
     """Number of self-contacts above the force threshold."""
     return self_contacts.float()

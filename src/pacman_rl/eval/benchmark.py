@@ -18,12 +18,11 @@ from pathlib import Path
 import torch
 
 from pacman_rl.config import Config, load_config
+from pacman_rl.envs.dodge import TRIAL_STEPS, goto_command
 from pacman_rl.envs.launcher import Throws, seeded_throws
 
 SETTLE_STEPS = 20
 """Control steps of standing before the throw (≥ 19 so the 18-steps-back depth frame is real)."""
-TRIAL_STEPS = 120
-"""Control steps from launch in which a hit or fall fails the trial (2.4 s)."""
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -110,13 +109,15 @@ def _input_size(module) -> int | None:
 
 
 def eval_config(policy: PolicyAdapter, num_envs: int, device: str, seed: int) -> Config:
-    """The benchmark's env config: clean stands (no joint noise, heading 0), no ball-free worlds,
-    no camera randomisation, the policy's perception, the filter when asked."""
+    """The benchmark's env config: clean stands (default pose, no joint noise, heading 0, zero
+    command), no ball-free or walk-home worlds, no randomisation of physics, sensors or camera,
+    the policy's perception, the filter when asked. Deterministic for a given policy and seed."""
     return load_config("base.yaml", [
         f"device={device}", f"seed={seed}", f"env.num_envs={num_envs}", f"env.perception={policy.perception}",
         f"env.barrier={'joint_cbf_filter' if policy.barrier_filter else 'none'}",
         "env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.throws.standing_fraction=0.0",
-        "env.camera.randomize=false", "env.episode_length_s=30.0",
+        "env.camera.randomize=false", "env.randomization.enabled=false", "env.reference_init=0.0",
+        "env.home.fraction=0.0", "env.episode_length_s=30.0",
     ])
 
 
@@ -165,18 +166,6 @@ BLEND_STEPS = 25
 """Walk ↔ dodge switch: joint targets blended linearly over 0.5 s."""
 HOME_TOLERANCE = (0.15, 0.15, 0.2)
 """Home when within this position error (m), heading error (rad) and speed (m/s)."""
-
-
-def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,
-                 gain: float = 1.0, heading_gain: float = 1.5, limits=(0.5, 0.3, 0.8)) -> torch.Tensor:
-    """(N, 3) body-frame twist (vx, vy, ωz) toward the station: proportional on position and heading."""
-    err = home_xy - pos_xy
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    ex, ey = c * err[:, 0] + s * err[:, 1], -s * err[:, 0] + c * err[:, 1]
-    dyaw = torch.atan2(torch.sin(home_yaw - yaw), torch.cos(home_yaw - yaw))
-    cmd = torch.stack([gain * ex, gain * ey, heading_gain * dyaw], dim=-1)
-    lim = torch.tensor(limits, device=cmd.device)
-    return torch.maximum(torch.minimum(cmd, lim), -lim)
 
 
 def deployment_throws(worlds: int, rounds: int, seed: int) -> Throws:

@@ -24,6 +24,7 @@ robot, while height and tilt relative to the ground stay visible to the discrimi
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -102,11 +103,13 @@ def clip_transitions(clip: MotionClip, device: str | torch.device = "cpu") -> to
 
 
 class MotionLibrary:
-    """Every clip of a folder at the control rate, as one tensor of (s, s′) pairs to sample from.
+    """Every clip of a folder at the control rate: one tensor of (s, s′) pairs to sample from (the
+    discriminator's expert data) and the robot state of every frame (reference-state init).
 
     Clips at another frame rate are resampled to ``fps`` on load (``MotionClip.resample``), so a
-    pair spans one control step like the environment's. Sampling is uniform over all pairs, so a
-    clip counts in proportion to its duration.
+    pair spans one control step like the environment's. Sampling is uniform over all pairs and
+    frames, so a clip counts in proportion to its duration. ``load_motion_library`` shares one
+    library per folder and device between the environment and the discriminator.
     """
 
     def __init__(self, folder: str | Path | None = None, device: str | torch.device = "cpu",
@@ -131,6 +134,20 @@ class MotionLibrary:
         """All expert pairs of all clips, float32 on ``device``."""
         self.clip_of_pair = torch.cat([torch.full((len(p),), i, device=self.device) for i, p in enumerate(pairs)])
         """(M,) index into ``clips`` of every pair."""
+
+        def cat(get):
+            return torch.cat([torch.as_tensor(np.asarray(get(c), dtype=np.float32), device=self.device)
+                              for c in self.clips], dim=0)
+
+        self.states = {
+            "root_height": cat(lambda c: c.root_pos[:, 2]),  # (S,) m
+            "root_quat": cat(lambda c: c.root_quat),  # (S, 4) w x y z
+            "joint_pos": cat(lambda c: c.joint_pos),  # (S, 29) rad
+            "joint_vel": cat(lambda c: c.joint_vel),  # (S, 29) rad/s
+            "root_lin_vel_w": cat(lambda c: c.body_lin_vel_w[:, 0]),  # (S, 3) m/s
+            "root_ang_vel_w": cat(lambda c: c.body_ang_vel_w[:, 0]),  # (S, 3) rad/s
+        }
+        """The robot state of every frame of every clip (S frames), world frame as recorded."""
         self.feature_dim = amp_feature_dim()
         """F, the features of one state (a pair has 2F)."""
         if self.pairs.shape[1] != 2 * self.feature_dim:
@@ -150,3 +167,20 @@ class MotionLibrary:
         """(n, 2F) random expert pairs (with replacement); ``generator`` must live on ``device``."""
         idx = torch.randint(0, self.num_pairs, (n,), device=self.device, generator=generator)
         return self.pairs[idx]
+
+    def sample_states(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """``n`` random frames' robot states (with replacement), keyed as ``states``."""
+        num = self.states["root_height"].shape[0]
+        idx = torch.randint(0, num, (n,), device=self.device, generator=generator)
+        return {k: v[idx] for k, v in self.states.items()}
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_library(folder: str, device: str) -> MotionLibrary:
+    return MotionLibrary(folder or None, device=device)
+
+
+def load_motion_library(folder: str | Path | None = None, device: str | torch.device = "cpu") -> MotionLibrary:
+    """The ``MotionLibrary`` of ``folder`` (default: the project's ``motions/``) on ``device``, loaded
+    once per process (the environment's reference-state init and the discriminator share it)."""
+    return _cached_library(str(folder or ""), str(torch.device(device)))

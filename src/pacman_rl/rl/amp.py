@@ -2,7 +2,8 @@
 
 Owns the discriminator over (s, s′) body-feature pairs, its LSGAN loss with a gradient penalty on
 expert samples, the replay buffer of policy transitions, the AMP feature normaliser, the style
-reward mixed into the task reward, and their optimiser and checkpoint state. ``AMPPPO`` subclasses
+reward mixed into the task reward (the release's 0.5 · r_task + 0.5 · (0.5 · style), the style
+term not × dt), and their optimiser and checkpoint state. ``AMPPPO`` subclasses
 ``rsl_rl.algorithms.PPO``: ``algorithm.class_name: "pacman_rl.rl.amp:AMPPPO"`` and the keys of
 ``amp_cfg`` reach it as constructor arguments, so rsl-rl needs no fork.
 
@@ -24,11 +25,19 @@ from tensordict import TensorDict
 class AMPDiscriminator(nn.Module):
     """D(s, s′): an MLP on normalised feature pairs, trained with LSGAN targets +1 (expert), −1 (policy)."""
 
-    def __init__(self, pair_dim: int, hidden_dims=(1024, 512), grad_penalty: float = 10.0):
+    def __init__(self, pair_dim: int, hidden_dims=(1024, 512, 256), grad_penalty: float = 10.0):
         super().__init__()
         self.normalizer = EmpiricalNormalization(pair_dim)
         self.mlp = MLP(pair_dim, 1, list(hidden_dims), "relu")
         self.grad_penalty = grad_penalty
+
+    def parameter_groups(self, weight_decay: tuple[float, float]) -> list[dict]:
+        """Optimiser groups: the trunk with ``weight_decay[0]``, the output layer with ``weight_decay[1]``."""
+        head = self.mlp[-1]
+        head_ids = {id(p) for p in head.parameters()}
+        trunk = [p for p in self.mlp.parameters() if id(p) not in head_ids]
+        return [{"params": trunk, "weight_decay": float(weight_decay[0])},
+                {"params": list(head.parameters()), "weight_decay": float(weight_decay[1])}]
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
         """(B, 2F) → (B,) raw scores."""
@@ -81,33 +90,37 @@ class AMPPPO(PPO):
 
     Extra constructor arguments (``algorithm`` config keys):
         amp_cfg: dict with ``obs_dim`` (F, one state's features), ``motion_dir`` (clip folder, or
-            None for the project's ``motions/``), ``style_weight`` (0.5), ``reward_dt`` (control
-            step, multiplies the style reward like every other reward row), ``hidden_dims``,
-            ``learning_rate``, ``grad_penalty`` (10), ``replay_size``, ``batch_size``,
-            ``num_batches`` (discriminator steps per update).
+            None for the project's ``motions/``), ``task_share`` (0.5) and ``style_weight`` (0.5):
+            the reward stored for PPO is task_share · r_task + (1 − task_share) · style_weight ·
+            style, per step (the style term is not × dt); ``hidden_dims``, ``weight_decay``
+            (trunk, head), ``learning_rate``, ``grad_penalty`` (10), ``replay_size``,
+            ``pairs_per_iteration`` (policy and expert pairs the discriminator sees per update)
+            and ``num_batches`` (discriminator steps they are split into).
     """
 
     def __init__(self, actor, critic, storage, amp_cfg: dict, **kwargs):
         super().__init__(actor, critic, storage, **kwargs)
-        from pacman_rl.motions.features import MotionLibrary  # the expert data
+        from pacman_rl.motions.features import load_motion_library  # the expert data
 
         cfg = dict(amp_cfg)
         self.amp_obs_dim = int(cfg["obs_dim"])
+        self.task_share = float(cfg.get("task_share", 0.5))
         self.style_weight = float(cfg.get("style_weight", 0.5))
-        self.reward_dt = float(cfg.get("reward_dt", 0.02))
-        self.amp_batch_size = int(cfg.get("batch_size", 4096))
         self.amp_num_batches = int(cfg.get("num_batches", 4))
+        self.amp_batch_size = max(1, int(cfg.get("pairs_per_iteration", 49152)) // self.amp_num_batches)
         pair_dim = 2 * self.amp_obs_dim
-        self.discriminator = AMPDiscriminator(pair_dim, cfg.get("hidden_dims", (1024, 512)),
+        self.discriminator = AMPDiscriminator(pair_dim, cfg.get("hidden_dims", (1024, 512, 256)),
                                               float(cfg.get("grad_penalty", 10.0))).to(self.device)
-        self.amp_optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=float(cfg.get("learning_rate", 1e-4)))
+        self.amp_optimizer = torch.optim.Adam(self.discriminator.parameter_groups(cfg.get("weight_decay", (1e-3, 1e-2))),
+                                              lr=float(cfg.get("learning_rate", 1e-4)))
         self.replay = ReplayBuffer(int(cfg.get("replay_size", 200_000)), pair_dim, self.device)
-        self.motions = MotionLibrary(cfg.get("motion_dir"), device=self.device)
+        self.motions = load_motion_library(cfg.get("motion_dir"), self.device)
         if self.motions.feature_dim != self.amp_obs_dim:
             raise ValueError(f"AMP features: the environment gives {self.amp_obs_dim} per state, "
                              f"the motion library {self.motions.feature_dim}")
         self._amp_state: torch.Tensor | None = None
-        self.last_style_reward = torch.zeros(1, device=self.device)
+        self._sums = torch.zeros(3, device=self.device)
+        """Rollout sums of the stored reward's style part, its task part, and the steps."""
 
     # ------------------------------------------------------------------ rollout
 
@@ -115,12 +128,16 @@ class AMPPPO(PPO):
         self._amp_state = obs["amp"].clone()
         return super().act(obs)
 
+    def mix_rewards(self, task: torch.Tensor, style: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(task part, style part) of the stored reward: share · r_task and (1 − share) · w · style."""
+        return self.task_share * task, (1.0 - self.task_share) * self.style_weight * style
+
     def process_env_step(self, obs: TensorDict, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
         pairs = torch.cat([self._amp_state, extras["amp_next"].to(self.device)], dim=-1)
-        style = self.discriminator.style_reward(pairs)
-        self.last_style_reward = style.mean()
+        task, style = self.mix_rewards(rewards, self.discriminator.style_reward(pairs))
+        self._sums += torch.stack([style.mean(), task.mean(), torch.ones((), device=self.device)])
         self.replay.insert(pairs)
-        super().process_env_step(obs, rewards + self.style_weight * self.reward_dt * style, dones, extras)
+        super().process_env_step(obs, task + style, dones, extras)
 
     # ------------------------------------------------------------------ update
 
@@ -146,7 +163,11 @@ class AMPPPO(PPO):
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
         for k, v in sums.items():
             loss_dict[f"amp_{k}"] = v / self.amp_num_batches
-        loss_dict["amp_style_reward"] = float(self.last_style_reward)
+        style, task, _ = (self._sums / self._sums[2].clamp(min=1)).tolist()
+        self._sums.zero_()
+        loss_dict["amp_style_reward"] = style  # per step, as stored (× (1 − share) · w)
+        loss_dict["amp_task_reward"] = task
+        loss_dict["amp_style_share"] = style / (style + abs(task)) if style + abs(task) > 0 else 0.0
         return loss_dict
 
     def train_mode(self) -> None:

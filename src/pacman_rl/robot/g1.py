@@ -1,8 +1,10 @@
-"""The Unitree G1 (29 DoF) facts: joint order, actuator table, default pose, action scale.
+"""The Unitree G1 (29 DoF) facts: joint order, actuator table, motor model, default pose, action scale.
 
 This module is the one place these numbers live (SPEC §1). It holds plain Python/NumPy data and
 must not import the simulator: the scene builder, the environment, the exporter and the deploy
-loop all read from here.
+loop all read from here. ``motor_command`` is the one reference definition of the release's
+actuator model (torque–speed limit and joint friction); the batched simulator's warp kernel
+computes the same formula and the CPU MuJoCo backend calls it.
 """
 
 from __future__ import annotations
@@ -51,6 +53,14 @@ class MotorGroup:
     """Reflected rotor inertia, kg·m²."""
     effort: float
     """Torque limit, N·m."""
+    torque_with: float
+    """Peak torque with the direction of motion (motoring, τ·q̇ > 0), N·m (release motor model)."""
+    torque_against: float
+    """Peak torque against the direction of motion (braking, or q̇ = 0), N·m (release motor model)."""
+    friction_static: float
+    """Coulomb joint friction Fs, N·m: the model applies −Fs·tanh(q̇ / FRICTION_VELOCITY)."""
+    friction_viscous: float
+    """Viscous joint friction Fd, N·m·s/rad: the model applies −Fd·q̇."""
 
     @property
     def kp(self) -> float:
@@ -62,12 +72,18 @@ class MotorGroup:
 
 
 MOTOR_GROUPS: tuple[MotorGroup, ...] = (
-    MotorGroup("7520-22", ("hip_pitch", "hip_roll", "knee"), 0.025101925, 139.0),
-    MotorGroup("7520-14", ("hip_yaw", "waist_yaw"), 0.010177520, 88.0),
-    MotorGroup("5020x2", ("ankle_pitch", "ankle_roll", "waist_roll", "waist_pitch"), 0.007219450, 50.0),
+    MotorGroup("7520-22", ("hip_pitch", "hip_roll", "knee"), armature=0.025101925, effort=139.0,
+               torque_with=111.0, torque_against=131.0, friction_static=2.4, friction_viscous=0.24),
+    MotorGroup("7520-14", ("hip_yaw", "waist_yaw"), armature=0.010177520, effort=88.0,
+               torque_with=71.0, torque_against=83.0, friction_static=1.6, friction_viscous=0.16),
+    MotorGroup("5020x2", ("ankle_pitch", "ankle_roll", "waist_roll", "waist_pitch"), armature=0.007219450,
+               effort=50.0, torque_with=24.8, torque_against=31.9, friction_static=0.6, friction_viscous=0.06),
     MotorGroup("5020", ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll"),
-               0.003609725, 25.0),
-    MotorGroup("5010", ("wrist_pitch", "wrist_yaw"), 8.6110 / NATURAL_FREQ**2, 10.0),
+               armature=0.003609725, effort=25.0,
+               torque_with=24.8, torque_against=25.0, friction_static=0.6, friction_viscous=0.06),
+    # the arm curve (24.8 / 25) lies above this motor's effort limit of 10 N·m, which stays binding
+    MotorGroup("5010", ("wrist_pitch", "wrist_yaw"), armature=8.6110 / NATURAL_FREQ**2, effort=10.0,
+               torque_with=24.8, torque_against=25.0, friction_static=0.6, friction_viscous=0.06),
 )
 
 
@@ -93,6 +109,63 @@ KD = np.array([motor_group(j).kd for j in JOINT_NAMES])
 EFFORT_LIMIT = np.array([motor_group(j).effort for j in JOINT_NAMES])
 ACTION_SCALE = 0.25 * EFFORT_LIMIT / KP
 """q_target = q_default + ACTION_SCALE * action (rad per unit action)."""
+
+TORQUE_WITH = np.minimum([motor_group(j).torque_with for j in JOINT_NAMES], EFFORT_LIMIT)
+"""(29,) motor model: torque limit while motoring (τ·q̇ > 0), min(curve, effort), N·m."""
+TORQUE_AGAINST = np.minimum([motor_group(j).torque_against for j in JOINT_NAMES], EFFORT_LIMIT)
+"""(29,) motor model: torque limit while braking or at rest (τ·q̇ ≤ 0), min(curve, effort), N·m."""
+FRICTION_STATIC = np.array([motor_group(j).friction_static for j in JOINT_NAMES])
+"""(29,) motor model: Coulomb friction Fs, N·m."""
+FRICTION_VISCOUS = np.array([motor_group(j).friction_viscous for j in JOINT_NAMES])
+"""(29,) motor model: viscous friction Fd, N·m·s/rad (also the scene's compiled joint damping)."""
+FRICTION_VELOCITY = 0.01
+"""Motor model: velocity scale of the smooth Coulomb friction Fs·tanh(q̇ / FRICTION_VELOCITY), rad/s."""
+
+
+def friction_damping(qd: np.ndarray) -> np.ndarray:
+    """(..., 29) the joint damping D, N·m·s/rad, for which ``D · q̇`` is the motor model's joint
+    friction ``FRICTION_STATIC · tanh(q̇ / FRICTION_VELOCITY) + FRICTION_VISCOUS · q̇`` at ``qd``
+    (..., 29); at q̇ = 0 its limit ``FRICTION_STATIC / FRICTION_VELOCITY + FRICTION_VISCOUS``."""
+    x = np.asarray(qd) / FRICTION_VELOCITY
+    small = np.abs(x) < 1e-4
+    tanh_over_x = np.where(small, 1.0, np.tanh(x) / np.where(small, 1.0, x))
+    return FRICTION_VISCOUS + FRICTION_STATIC / FRICTION_VELOCITY * tanh_over_x
+
+
+def motor_command(q_target: np.ndarray, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The release's actuator model for one physics substep: (servo ctrl, joint damping).
+
+    Inputs are (..., 29) in policy order: position targets, joint angles and joint velocities at
+    the start of the substep. The PD torque ``τ_pd = KP (q_target − q) − KD q̇`` is clipped to the
+    torque–speed limit, ``TORQUE_WITH`` where ``τ_pd · q̇ > 0`` (motoring) and ``TORQUE_AGAINST``
+    otherwise (braking, or q̇ = 0).
+
+    Returns (..., 29) ``ctrl`` and (..., 29) ``damping``:
+
+    - ``ctrl = q + (τ + KD q̇) / KP``, the position target for which MuJoCo's position servo,
+      ``KP (ctrl − q) − KD q̇`` on the same state, produces exactly the clipped τ. The torque thus
+      still comes out of the servo, so MuJoCo keeps its implicit treatment of the servo damping
+      (implicitfast); unclipped, ``ctrl == q_target``.
+    - ``damping = friction_damping(q̇)``, to write as the joints' damping (``dof_damping``) for
+      this substep: MuJoCo's damper force ``−damping · q̇`` is then exactly the friction
+      ``−(Fs·tanh(q̇/0.01) + Fd·q̇)`` at this state, and implicitfast integrates it implicitly.
+
+    Why damping and not an applied force (``qfrc_applied = −Fs·tanh(q̇/0.01)``): the Coulomb part's
+    slope at rest, Fs/0.01 (240 N·m·s/rad at the knee, 60 at a wrist), is far above what an
+    explicit 5 ms step can hold (~2·I/dt for the joint's inertia I: a few N·m·s/rad at a wrist).
+    Applied explicitly it made every joint of a pinned robot at rest flip the sign of q̇ at every
+    substep (up to 0.35 rad/s), and two runs 1e-7 rad apart diverged by 1e-2 rad within 0.5 s. As
+    a damping, the friction cannot reverse a joint's motion within a substep. The
+    speed-independent Fd is also the compiled joint damping (``scene.build_spec``), the value
+    wherever the model is not applied.
+    """
+    q_target, q, qd = np.asarray(q_target), np.asarray(q), np.asarray(qd)
+    tau_pd = KP * (q_target - q) - KD * qd
+    limit = np.where(tau_pd * qd > 0, TORQUE_WITH, TORQUE_AGAINST)
+    tau = np.clip(tau_pd, -limit, limit)
+    ctrl = q + (tau + KD * qd) / KP
+    return ctrl, friction_damping(qd)
+
 
 DEFAULT_BASE_HEIGHT = 0.76
 """Pelvis height of the "knees bent" default pose, m."""

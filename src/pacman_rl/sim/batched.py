@@ -1,9 +1,10 @@
 """BatchedSim: N worlds of the dodgeball scene on MuJoCo-Warp, with zero-copy torch views.
 
-Owns the mjwarp ``Model``/``Data``, the control step (``substeps`` physics steps plus the contact
-read-outs the environment needs, captured as one warp graph: a CUDA graph on the GPU, a recorded
-launch stream on the CPU), masked in-place writes of
-state, and the per-world ball radius. It knows nothing of rewards, throws or policies.
+Owns the mjwarp ``Model``/``Data``, the control step (``substeps`` physics steps, each optionally
+preceded by the release's motor model, plus the contact read-outs the environment needs, captured
+as one warp graph: a CUDA graph on the GPU, a recorded launch stream on the CPU), masked in-place
+writes of state, and the per-world model parameters (ball radius, geom friction, body com offsets).
+It knows nothing of rewards, throws or policies.
 
 State read after ``step()``: ``qpos``/``qvel`` are the integrated state; body poses (``xpos``,
 ``xquat``) and com velocities (``cvel``) are refreshed from that state at the end of the step
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from pacman_rl.robot import g1
 from pacman_rl.sim.scene import SceneIndex, default_qpos
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
@@ -105,6 +107,42 @@ def _contact_summary(
             wp.atomic_add(self_contacts, w, 1)
 
 
+@wp.kernel
+def _motor_command(
+    qpos: wp.array2d(dtype=float),
+    qvel: wp.array2d(dtype=float),
+    target: wp.array2d(dtype=float),
+    joint_qpos: wp.array(dtype=int),
+    joint_qvel: wp.array(dtype=int),
+    kp: wp.array(dtype=float),
+    kd: wp.array(dtype=float),
+    torque_with: wp.array(dtype=float),
+    torque_against: wp.array(dtype=float),
+    friction_static: wp.array(dtype=float),
+    friction_viscous: wp.array(dtype=float),
+    friction_velocity: float,
+    ctrl: wp.array2d(dtype=float),
+    dof_damping: wp.array2d(dtype=float),
+):
+    """Per (world, joint): ``g1.motor_command`` in float32 — the servo ctrl that yields the clipped
+    torque, and the joint damping whose damper force is the joint friction."""
+    w, j = wp.tid()
+    dof = joint_qvel[j]
+    q = qpos[w, joint_qpos[j]]
+    qd = qvel[w, dof]
+    tau = kp[j] * (target[w, j] - q) - kd[j] * qd
+    limit = torque_against[j]
+    if tau * qd > 0.0:
+        limit = torque_with[j]
+    tau = wp.clamp(tau, -limit, limit)
+    ctrl[w, j] = q + (tau + kd[j] * qd) / kp[j]
+    x = qd / friction_velocity
+    tanh_over_x = float(1.0)
+    if wp.abs(x) >= 1.0e-4:
+        tanh_over_x = wp.tanh(x) / x
+    dof_damping[w, dof] = friction_viscous[j] + friction_static[j] / friction_velocity * tanh_over_x
+
+
 def resolve_device(device: str) -> str:
     """``auto`` → ``cuda`` when a CUDA device is usable by both torch and warp, else ``cpu``."""
     if device not in ("auto", "cuda", "cpu"):
@@ -132,12 +170,19 @@ class BatchedSim:
             graph: a CUDA graph on the GPU, a recorded launch stream replayed in C++ on the CPU
             (on a 2-core CPU the bare physics step ran 17× faster than Python launches at 4 worlds,
             1.7× at 64). False: launch every kernel from Python.
+        motor_model: apply the release's actuator model (``g1.motor_command``: torque–speed limit
+            and joint friction) before every physics substep, from the targets that ``step``
+            stores in ``target``: it writes the joints' ``ctrl`` and their per-world damping
+            (``dof_damping``). Pass ``SimCfg.motor_model``, and a model built with the same flag.
+            False: ``ctrl`` is the plain clipped PD servo's target, exactly as without the model.
     """
 
     def __init__(self, model: mujoco.MjModel, num_worlds: int, device: str = "auto", substeps: int = 4,
-                 nconmax: int = 48, njmax: int = 192, self_force_threshold: float = 10.0, graphs: bool = True):
+                 nconmax: int = 48, njmax: int = 192, self_force_threshold: float = 10.0, graphs: bool = True,
+                 motor_model: bool = False):
         self.mj_model = model
         self.graphs = graphs
+        self.motor_model = motor_model
         self.num_worlds = num_worlds
         self.substeps = substeps
         self.index = SceneIndex.from_model(model)
@@ -152,7 +197,11 @@ class BatchedSim:
         mjd.qpos[:] = default_qpos(model, self.index)
         mujoco.mj_forward(model, mjd)
         with wp.ScopedDevice(self.wp_device):
-            self.model = mjw.put_model(model, batch_sizes={"geom_size": num_worlds, "body_inertia": num_worlds})
+            batch = {"geom_size": num_worlds, "body_inertia": num_worlds, "geom_friction": num_worlds,
+                     "body_ipos": num_worlds}
+            if motor_model:
+                batch["dof_damping"] = num_worlds  # the motor model's friction, rewritten per substep
+            self.model = mjw.put_model(model, batch_sizes=batch)
             # SPEC §1 fixes 10 solver and 20 line-search iterations: reaching them is not an overflow.
             self.model.opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS | mjw.OverflowType.ITERATIONS)
             self.data = mjw.put_data(model, mjd, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
@@ -167,11 +216,25 @@ class BatchedSim:
             self._ball_floor = wp.zeros(num_worlds, dtype=int)
             self._foot_contact = wp.zeros((num_worlds, 2), dtype=int)
             self._self_contacts = wp.zeros(num_worlds, dtype=int)
+            if motor_model:
+                self._target = wp.clone(self.data.ctrl)
+                # the inputs of _motor_command after (qpos, qvel, target): (29,) addresses and numbers
+                self._motor_params = [
+                    wp.array(self.index.joint_qpos, dtype=int), wp.array(self.index.joint_qvel, dtype=int),
+                    *(wp.array(x, dtype=float) for x in (g1.KP, g1.KD, g1.TORQUE_WITH, g1.TORQUE_AGAINST,
+                                                         g1.FRICTION_STATIC, g1.FRICTION_VISCOUS)),
+                    float(g1.FRICTION_VELOCITY)]
 
         d = self.data
         t = wp.to_torch
         # (N, nq) (N, nv) (N, nu): state and controls
         self.qpos, self.qvel, self.ctrl, self.qacc = t(d.qpos), t(d.qvel), t(d.ctrl), t(d.qacc)
+        self.target = t(self._target) if motor_model else self.ctrl
+        """(N, nu) the position targets of the last ``step`` (with ``motor_model`` off, ``ctrl``
+        itself; on, ``ctrl[:, :29]`` holds the motor model's servo ctrl of the last substep)."""
+        self.dof_damping = t(self.model.dof_damping)  # (N or 1, nv)
+        """Joint damping, N·m·s/rad: per world with ``motor_model`` (its friction, rewritten before
+        every substep: the damper force −damping·q̇ is the joint friction), else shared (1, nv)."""
         # (N, nbody, 3) (N, nbody, 4 wxyz) (N, nbody, 6 ang:lin about subtree com of the root)
         self.xpos, self.xquat, self.cvel = t(d.xpos), t(d.xquat), t(d.cvel)
         self.subtree_com = t(d.subtree_com)
@@ -179,6 +242,10 @@ class BatchedSim:
         self.actuator_force = t(d.actuator_force)
         self.geom_size = t(self.model.geom_size)  # (N, ngeom, 3)
         self.body_inertia = t(self.model.body_inertia)  # (N, nbody, 3)
+        self.geom_friction = t(self.model.geom_friction)  # (N, ngeom, 3) slide, spin, roll
+        """Per-world geom friction (contacts mix it per world); write in place, no recompiling."""
+        self.body_ipos = t(self.model.body_ipos)  # (N, nbody, 3)
+        """Per-world body centre of mass in the body frame (kinematics reads it per world)."""
         # (N,) bool contact read-outs of the last step
         self.ball_hit = t(self._ball_hit)
         """The ball touched a robot collision geom in any substep of the last step."""
@@ -200,6 +267,10 @@ class BatchedSim:
         self._ball_hit.zero_()
         self._ball_floor.zero_()
         for _ in range(self.substeps):
+            if self.motor_model:
+                wp.launch(_motor_command, dim=(self.num_worlds, g1.NUM_JOINTS),
+                          inputs=[d.qpos, d.qvel, self._target, *self._motor_params],
+                          outputs=[d.ctrl, m.dof_damping])
             mjw.step(m, d)
             wp.launch(_latch_ball_contacts, dim=d.naconmax,
                       inputs=[d.nacon, d.contact.geom, d.contact.dist, d.contact.worldid, self._geom_kind,
@@ -281,9 +352,14 @@ class BatchedSim:
             self._recorded_by_torch = False
 
     def step(self, q_target: torch.Tensor | None = None) -> None:
-        """One control step: write the (N, nu) position targets, run ``substeps`` physics steps."""
+        """One control step: store the (N, nu) position targets (None: keep the last), run
+        ``substeps`` physics steps. With ``motor_model`` the targets go to ``target`` and ``ctrl``
+        (non-joint actuators, e.g. the gimbal servo, keep theirs); the model then rewrites the 29
+        joint columns of ``ctrl`` before every substep."""
         if q_target is not None:
-            self.ctrl.copy_(q_target)
+            self.target.copy_(q_target)
+            if self.motor_model:
+                self.ctrl.copy_(q_target)
         self.run_graph("step", self._physics)
 
     def forward(self) -> None:

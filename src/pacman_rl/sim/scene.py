@@ -15,7 +15,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from pacman_rl.config import SimCfg
+from pacman_rl.config import SimCfg, ThrowCfg
 from pacman_rl.robot import g1
 
 BALL_BODY = "ball"
@@ -63,12 +63,17 @@ def build_spec(cfg: SimCfg, gimbal: bool = False, xml: Path = g1.G1_XML) -> mujo
     opt.iterations = cfg.solver_iterations
     opt.ls_iterations = cfg.ls_iterations
 
-    # Actuated joints: armature and one position servo each, in policy order.
-    for name, arm, kp, kd, effort in zip(g1.JOINT_NAMES, g1.ARMATURE, g1.KP, g1.KD, g1.EFFORT_LIMIT):
+    # Actuated joints: armature, damping and one position servo each, in policy order. With the motor
+    # model the damping is its viscous friction Fd; the simulators raise it per substep to
+    # g1.motor_command's damping, which adds the Coulomb part.
+    damping = g1.FRICTION_VISCOUS if cfg.motor_model else np.zeros(g1.NUM_JOINTS)
+    for name, arm, fd, kp, kd, effort in zip(g1.JOINT_NAMES, g1.ARMATURE, damping, g1.KP, g1.KD,
+                                             g1.EFFORT_LIMIT):
         joint = spec.joint(name)
         if joint is None:
             raise AssetError(f"robot asset {xml} has no joint {name!r}")
         joint.armature = float(arm)
+        joint.damping[0] = float(fd)  # linear coefficient (MuJoCo 4: [linear, polynomial terms])
         act = spec.add_actuator(name=name.removesuffix("_joint"), target=name)
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
         act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
@@ -95,7 +100,7 @@ def build_spec(cfg: SimCfg, gimbal: bool = False, xml: Path = g1.G1_XML) -> mujo
                    condim=3, group=0, rgba=[0.45, 0.5, 0.55, 1])
     world.add_light(pos=[0, 0, 4], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
 
-    ball = world.add_body(name=BALL_BODY, pos=[-50.0, 0.0, BALL_MAX_RADIUS])
+    ball = world.add_body(name=BALL_BODY, pos=list(BALL_PARK))
     ball.add_freejoint(name="ball_joint")
     ball.add_geom(name=BALL_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[BALL_MAX_RADIUS, 0, 0],
                   mass=cfg.ball_mass, condim=3, group=BALL_GROUP, rgba=[1.0, 0.45, 0.1, 1])
@@ -215,5 +220,7 @@ def default_qpos(m: mujoco.MjModel, index: SceneIndex | None = None) -> np.ndarr
     return qpos
 
 
-BALL_PARK = (-50.0, 0.0, BALL_MAX_RADIUS)
-"""Where a ball out of play rests on the floor (world frame, far behind every robot)."""
+_PARK = ThrowCfg().park_offset
+BALL_PARK = (_PARK[0], _PARK[1], max(_PARK[2], BALL_MAX_RADIUS))
+"""Where a ball out of play rests for a robot spawned at the origin: ``ThrowCfg.park_offset``,
+lying on the floor (the environment parks each world's ball by its own home and radius)."""

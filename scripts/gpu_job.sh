@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# One GPU job that fits the lending limits (10 min a command, at most 8 files of 16 MiB back under
+# $OUT): train the runs of PLAN at once (CUDA MPS where the image has it, so their small kernels
+# share the GPU), each for MINUTES of wall clock (train.max_minutes, env build and kernel
+# compilation included), evaluate each on the GPU on 100 seeded reset throws, and keep under $OUT
+# one tarball per run (resume.pt, export/, curve.csv, the evaluation, the log's tail). The
+# tarballs are refreshed every 30 s while training, so a call cut off at its limit still returns
+# the last checkpoint written.
+#
+#   bash scripts/gpu_job.sh PLAN MINUTES [WORLDS]        (WORLDS default 8192)
+#
+# PLAN: a file, one run per line: NAME CONFIG [KEY=VALUE ...] (config overrides; `src=DIR` runs
+# that line with the package found in DIR instead of ./src, e.g. an older checkout for a
+# before/after comparison). Each run goes on from runs/gpu/NAME/latest.pt where an earlier call on
+# this machine left one, else from policies/NAME/resume.pt where the repository has one.
+# Unpack the results here with scripts/unpack_gpu.sh.
+set -uo pipefail
+plan=${1:?PLAN file}; minutes=${2:?MINUTES}; worlds=${3:-8192}
+out=${OUT:-gpu_out}; runs=runs/gpu; save_every=${SAVE_EVERY:-25}
+mkdir -p "$out" "$runs"; out=$(cd "$out" && pwd)
+py=${PYTHON:-python3}
+base_path=${PYTHONPATH:-}
+
+if command -v nvidia-cuda-mps-control >/dev/null 2>&1; then
+  nvidia-cuda-mps-control -d 2>/dev/null  # fails harmlessly where a daemon already runs
+  if pgrep -f nvidia-cuda-mps-control >/dev/null && $py -c "import torch; torch.zeros(1, device='cuda')" 2>/dev/null; then
+    echo "CUDA MPS on"
+  else
+    echo quit | nvidia-cuda-mps-control 2>/dev/null; echo "CUDA MPS unavailable: runs take turns on the GPU"
+  fi
+fi
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | sed 's/^/GPU: /'
+
+names=(); declare -A pid cfg sets src
+while read -r name config rest; do
+  [[ -z ${name:-} || $name == \#* ]] && continue
+  names+=("$name"); cfg[$name]=$config; src[$name]=src; sets[$name]=""
+  for kv in $rest; do
+    if [[ $kv == src=* ]]; then src[$name]=${kv#src=}; else sets[$name]+=" $kv"; fi
+  done
+done < "$plan"
+
+pack() {  # per run: NAME.tgz (and with SNAPSHOTS=1 NAME_snapshots.tgz: every export/model_*), each
+  # written to a temporary name and renamed
+  for n in "${names[@]}"; do
+    local d=$runs/$n files=()
+    [[ -f $d/train.log ]] && tail -c 20000 "$d/train.log" > "$d/train.tail"
+    for f in resume.pt export/policy.pt export/policy.json curve.csv eval/result.json train.tail; do
+      [[ -e $d/$f ]] && files+=("$f")
+    done
+    for f in "$d"/events.out.tfevents*; do [[ -e $f ]] && files+=("${f#"$d"/}"); done
+    [[ ${#files[@]} -gt 0 ]] || continue
+    tar czf "$out/$n.tgz.tmp" -C "$d" "${files[@]}" 2>/dev/null && mv "$out/$n.tgz.tmp" "$out/$n.tgz"
+    if [[ ${SNAPSHOTS:-0} == 1 ]] && compgen -G "$d/export/model_*" >/dev/null; then
+      (cd "$d" && tar czf "$out/${n}_snapshots.tgz.tmp" --exclude='*.tmp' export/model_*) && \
+        mv "$out/${n}_snapshots.tgz.tmp" "$out/${n}_snapshots.tgz"
+    fi
+  done
+}
+
+kill_after=$(awk -v m="$minutes" 'BEGIN { printf "%d", 60 * m + 60 }')
+started=$(date +%s)
+for n in "${names[@]}"; do
+  d=$runs/$n; mkdir -p "$d"
+  resume=()
+  if [[ -f $d/latest.pt ]]; then resume=(--resume "$d/latest.pt")
+  elif [[ -f policies/$n/resume.pt ]]; then resume=(--resume "policies/$n/resume.pt"); fi
+  echo "start $n: ${cfg[$n]} ${resume[*]:-from scratch}${sets[$n]} (package from ${src[$n]})"
+  PYTHONPATH="$PWD/${src[$n]}:$base_path" timeout "$kill_after" $py -m pacman_rl train --config "${cfg[$n]}" \
+    --run-dir "$d" "${resume[@]}" --set "env.num_envs=$worlds" train.max_iterations=1000000 \
+    "train.max_minutes=$minutes" "train.save_interval=$save_every" ${sets[$n]} >>"$d/train.log" 2>&1 &
+  pid[$n]=$!
+done
+while pgrep -P $$ -f "pacman_rl train" >/dev/null; do sleep 30; pack; done
+for n in "${names[@]}"; do
+  wait "${pid[$n]}"; rc=$?
+  it=$(grep -o '"iteration": [0-9]*' "$runs/$n/export/policy.json" 2>/dev/null | grep -o '[0-9]*$' || echo -1)
+  echo "trained $n: rc=$rc iterations=$(( it + 1 )) after $(( $(date +%s) - started )) s"
+  [[ $rc == 0 ]] || tail -3 "$runs/$n/train.log" | sed "s/^/  $n: /"
+done
+pack
+for n in "${names[@]}"; do
+  [[ -f $runs/$n/export/policy.pt ]] || continue
+  PYTHONPATH="$PWD/${src[$n]}:$base_path" $py -m pacman_rl eval --policy "$runs/$n/export" --throws 100 --seed 0 \
+    --regime reset --device "${EVAL_DEVICE:-cuda}" --out "$runs/$n/eval" 2>&1 | tail -1 | sed "s/^/eval $n: /"
+done
+pack
+echo "job done after $(( $(date +%s) - started )) s"

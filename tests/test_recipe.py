@@ -1,0 +1,347 @@
+"""The training recipe of the release (SPEC §1, §6–§8), item by item: each test fails when its item
+is broken (parked ball, motion-prior strength, world mix, reference-state init, randomisation,
+Joint-CBF in training, hits, PPO details, learning curves)."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+import torch
+from conftest import cpu_config
+from rsl_rl.modules import EmpiricalNormalization
+
+from pacman_rl.config import ThrowCfg, load_config
+from pacman_rl.envs.dodge import DodgeEnv, goto_command
+from pacman_rl.envs.launcher import Throws
+from pacman_rl.envs.perception import FRAME_H, FRAME_W, clutter_frames, normalize_depth, randomize_depth
+from pacman_rl.robot import g1
+
+TINY = ["device=cpu", "train.actor_hidden_dims=[32,32]", "train.critic_hidden_dims=[32,32]",
+        "train.amp_hidden_dims=[32,32]", "train.amp_pairs_per_env=4", "train.save_interval=1"]
+
+
+def _zero(env):
+    return torch.zeros(env.num_envs, env.num_actions)
+
+
+# ---------------------------------------------------------------------------- 1. the parked ball
+
+
+def _in_flight_span(park_offset) -> float:
+    """Span (max − min) of the normalised in-flight ball distance ahead, with a normaliser fitted to
+    the whole rollout as rsl-rl's observation normaliser is."""
+    env = DodgeEnv(cpu_config(16, "env.throws.interval=[0.8,1.2]", "env.throws.standing_fraction=0.0",
+                              f"env.throws.park_offset={list(park_offset)}"), freeze_robot=True)
+    slot = env.layout["ball_pos_h"]
+    samples, live = [], []
+    for _ in range(120):
+        obs, *_ = env.step(_zero(env))
+        samples.append(obs["actor"][:, slot.start : slot.stop].clone())
+        live.append(env.launcher.in_flight.clone())
+    x, live = torch.cat(samples), torch.cat(live)
+    norm = EmpiricalNormalization(3, until=None)
+    norm.update(x)
+    z = norm(x)[live, 0]
+    return float(z.max() - z.min())
+
+
+def test_parked_ball_keeps_the_in_flight_ball_visible_to_the_normaliser():
+    near = _in_flight_span(ThrowCfg().park_offset)
+    far = _in_flight_span((-50.0, 0.0, 0.125))  # the old parking spot
+    print(f"in-flight span of the normalised ball distance: parked near {near:.2f} σ, parked at -50 m {far:.3f} σ")
+    assert near >= 0.5
+    assert far < 0.2  # what the old parking did to the state oracle
+
+
+# ---------------------------------------------------------------------------- 2. the motion prior
+
+
+def test_amp_reward_is_half_task_plus_half_of_half_style_not_times_dt():
+    from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
+
+    cfg = load_config("link_cbf_state.yaml", [*TINY, "env.num_envs=4", "train.amp=true"])
+    env = DodgeEnv(cfg, amp_features=True)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, env.amp_obs_dim), log_dir=None, device="cpu", cfg=cfg)
+    alg = runner.alg
+    obs = env.get_observations()
+    with torch.inference_mode():
+        actions = alg.act(obs)
+        obs, rewards, dones, extras = env.step(actions)
+        style = alg.discriminator.style_reward(torch.cat([alg._amp_state, extras["amp_next"]], -1))
+        alg.process_env_step(obs, rewards, dones, extras)
+    stored = alg.storage.rewards[0, :, 0]
+    torch.testing.assert_close(stored, 0.5 * rewards + 0.5 * (0.5 * style))
+    assert (style > 0.05).any()  # the style term is of order 1 per step, not × dt
+
+
+def test_discriminator_size_weight_decay_and_pairs_per_iteration():
+    from pacman_rl.rl.amp import AMPDiscriminator
+    from pacman_rl.rl.train import rsl_rl_config
+
+    full = rsl_rl_config(load_config("link_cbf_state.yaml"), 199)["algorithm"]["amp_cfg"]
+    assert full["hidden_dims"] == [1024, 512, 256] and full["weight_decay"] == [1e-3, 1e-2]
+    assert full["pairs_per_iteration"] >= 40_000  # at 8192 worlds (the release: ~49 k)
+    small = rsl_rl_config(load_config("link_cbf_state.yaml", ["env.num_envs=1024"]), 199)["algorithm"]["amp_cfg"]
+    assert small["pairs_per_iteration"] * 8 == full["pairs_per_iteration"]  # scales with the worlds
+    disc = AMPDiscriminator(398, full["hidden_dims"])
+    trunk, head = disc.parameter_groups(full["weight_decay"])
+    assert head["weight_decay"] == 1e-2 and trunk["weight_decay"] == 1e-3
+    assert [p.shape for p in head["params"]] == [torch.Size([1, 256]), torch.Size([1])]
+    assert len(trunk["params"]) == 6
+
+
+# ---------------------------------------------------------------------------- 3. world mix
+
+
+def test_world_mix_ball_free_stay_and_walk_home():
+    env = DodgeEnv(cpu_config(1000))
+    standing, home = env.launcher.standing, env.home_world
+    assert abs(standing.float().mean().item() - 0.2) < 0.05
+    assert not (standing & home).any()
+    assert abs(home[~standing].float().mean().item() - 0.5) < 0.06
+    assert "base_height" not in env._reward_terms  # the release dropped the row
+    assert {"track_lin_vel", "track_ang_vel"} <= set(env._reward_terms)
+
+
+def test_walk_home_command_is_a_clipped_p_controller():
+    pos = torch.tensor([[0.2, 0.0], [3.0, -4.0], [0.0, 0.0]])
+    yaw = torch.tensor([0.0, 0.0, 0.5])
+    cmd = goto_command(pos, yaw, torch.zeros(3, 2), torch.zeros(3), 1.5, 1.5, (math.inf, math.inf, 1.5), 1.3)
+    torch.testing.assert_close(cmd[0], torch.tensor([-0.3, 0.0, 0.0]))  # kp 1.5 on a 0.2 m error
+    torch.testing.assert_close(cmd[1, :2], 1.3 * torch.tensor([-0.6, 0.8]))  # norm clipped to 1.3 m/s
+    torch.testing.assert_close(cmd[2], torch.tensor([0.0, 0.0, -0.75]))  # 1.5 × the heading error
+
+    env = DodgeEnv(cpu_config(2, "env.throws.standing_fraction=0.0", "env.reset_yaw=false"), freeze_robot=True)
+    env.home_world.copy_(torch.tensor([True, False]))
+    q = env.sim.qpos.clone()
+    q[:, 0] += 0.4  # both robots 0.4 m ahead of home
+    env.sim.qpos.copy_(q)
+    env._update_commands(torch.zeros(2, dtype=torch.bool))
+    torch.testing.assert_close(env.commands, torch.tensor([[-0.6, 0.0, 0.0], [0.0, 0.0, 0.0]]), atol=1e-4, rtol=0)
+    obs = env._observations(torch.ones(2, dtype=torch.bool))["actor"]
+    s = env.layout["command"]
+    assert obs[0, s.stop - 3] == pytest.approx(-0.6, abs=1e-4) and (obs[1, s.start : s.stop] == 0).all()
+    # tracking rows pay only in walk-home worlds; foot slip counts only under a command
+    st = dict(env._state(), throw=torch.zeros(2, dtype=torch.bool), fall=torch.zeros(2, dtype=torch.bool))
+    lin = env._reward_terms["track_lin_vel"][1](st)
+    assert lin[0] > 0 and lin[1] == 0
+    qv = env.sim.qvel.clone()
+    qv[:, 0] = 0.5  # both robots sliding forward with their feet on the floor
+    env.sim.qvel.copy_(qv)
+    env.sim.forward()
+    env.sim.foot_contact.fill_(1)
+    slip = env._reward_terms["foot_slip"][1](st)
+    assert slip[0] > 0 and slip[1] == 0
+
+
+# ---------------------------------------------------------------------------- 4. reference-state init
+
+
+def test_reference_state_init_starts_from_clip_frames():
+    from pacman_rl.motions.features import load_motion_library
+
+    lib = load_motion_library()
+    ref = DodgeEnv(cpu_config(6, "env.reference_init=1.0"), freeze_robot=True)
+    q = ref.sim.qpos[:, ref._jq]
+    gap = torch.cdist(q, lib.states["joint_pos"], compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
+    assert (gap.values < 1e-5).all()
+    frame = gap.indices
+    torch.testing.assert_close(ref.sim.qpos[:, 2], lib.states["root_height"][frame])
+    torch.testing.assert_close(ref.sim.qvel[:, ref._jv], lib.states["joint_vel"][frame])
+    speed = lib.states["root_lin_vel_w"][frame].norm(dim=-1)
+    torch.testing.assert_close(ref.sim.qvel[:, :3].norm(dim=-1), speed)  # the heading turn keeps the speed
+    stand = DodgeEnv(cpu_config(6, "env.reference_init=0.0"), freeze_robot=True)
+    offset = stand.sim.qpos[:, stand._jq] - torch.tensor(g1.DEFAULT_JOINT_POS, dtype=torch.float32)
+    assert offset.abs().max() <= 0.05 + 1e-6 and (stand.sim.qvel == 0).all()
+
+
+# ---------------------------------------------------------------------------- 5. randomisation
+
+
+def test_pushes_bias_friction_com_and_noise():
+    knobs = ["env.randomization.noise_ang_vel=0", "env.randomization.noise_gravity=0",
+             "env.randomization.noise_joint_pos=0", "env.randomization.noise_joint_vel=0"]
+    env = DodgeEnv(cpu_config(64, "env.randomization.enabled=true", *knobs), freeze_robot=True)
+    rc = env.cfg.env.randomization
+    bias = env.encoder_bias
+    assert bias.abs().max() <= rc.encoder_bias and bias.std() > 0.25 * rc.encoder_bias
+    obs = env._observations(torch.ones(64, dtype=torch.bool))["actor"]
+    s = env.layout["joint_pos"]
+    read = obs[:, s.stop - 29 : s.stop]  # newest frame
+    true = env.sim.qpos[:, env._jq] - env.default_joint_pos
+    torch.testing.assert_close(read - true, bias)
+    friction = env.sim.geom_friction[:, env._foot_geoms, 0]
+    assert friction.min() >= 0.3 and friction.max() <= 1.2 and friction[:, 0].std() > 0.1
+    assert (friction == friction[:, :1]).all()  # one sole friction per world
+    offset = env.sim.body_ipos[:, env._torso] - env._torso_ipos
+    assert (offset.abs() <= torch.tensor(rc.torso_com_offset) + 1e-6).all() and offset.std(0).min() > 0.005
+    # a push: only where the timer ran out, within the ranges
+    env.push_timer.copy_(torch.where(torch.arange(64) < 32, 0.01, 10.0))
+    env.sim.qvel.zero_()
+    env._push()
+    kicked = env.sim.qvel[:, :3]
+    assert (kicked[32:] == 0).all() and (kicked[:32].abs().sum(-1) > 0).all()
+    assert (kicked[:32].abs() <= torch.tensor(rc.push_lin_vel)).all()
+    assert (env.push_timer[:32] >= 1.0).all()  # re-armed 1–3 s ahead
+    # observation noise, bounded by its knob
+    noisy = DodgeEnv(cpu_config(64, "env.randomization.enabled=true", "env.randomization.encoder_bias=0"),
+                     freeze_robot=True)
+    a = noisy._proprio_frame(noisy._state())
+    b = noisy._proprio_frame(noisy._state())
+    assert ((a - b)[:, 9:38].abs().max() <= 2 * 0.01 + 1e-6) and ((a - b)[:, 9:38].abs().max() > 0.005)
+    assert ((a - b)[:, 38:67].abs().max() <= 2 * 0.5 + 1e-6) and ((a - b)[:, 0:3].abs().max() > 0.05)
+    # the benchmark's config turns all of it off
+    clean = DodgeEnv(cpu_config(4, "env.randomization.enabled=false"), freeze_robot=True)
+    assert (clean.encoder_bias == 0).all() and torch.equal(clean._proprio_frame(clean._state()),
+                                                           clean._proprio_frame(clean._state()))
+
+
+def test_depth_offset_is_coherent_and_clutter_is_static():
+    base = load_config("base.yaml").env.camera
+    import dataclasses
+
+    only_offset = dataclasses.replace(base, ball_dropout=0.0, pixel_dropout=0.0, depth_jitter=0.0, edge_flicker=0.0)
+    clean = torch.full((8, FRAME_H, FRAME_W), 5.0)
+    clean[:, 3:6, 6:9] = 2.0  # a ball
+    out = randomize_depth(clean, 5.0, only_offset, torch.Generator().manual_seed(0))
+    shift = (out - clean)[:, 3:6, 6:9].reshape(8, -1)
+    assert (shift == shift[:, :1]).all() and shift.abs().max() <= 0.15  # one offset per frame
+    assert shift[:, 0].std() > 0.03 and (out[:, 0] == 5.0).all()
+    blobs = clutter_frames(4000, base, torch.Generator().manual_seed(0), "cpu")
+    has = (blobs < 5.0).flatten(1).any(-1)
+    assert abs(has.float().mean().item() - 0.6) < 0.03
+    size = (blobs < 5.0).flatten(1).sum(-1)[has]
+    assert size.min() >= 1 and size.max() <= 9
+    depth = blobs[blobs < 5.0]
+    assert depth.min() >= 0.5 and depth.max() <= 4.5
+    # in the env: the same blob in every frame of an episode, a new one after a reset
+    env = DodgeEnv(cpu_config(8, "env.perception=fixed_camera", "env.throws.standing_fraction=1.0"), freeze_robot=True)
+    first = env.perception.clutter.clone()
+    env.step(_zero(env))
+    assert torch.equal(env.perception.clutter, first) and (first < 5.0).any()
+    env.perception.update(torch.ones(8, dtype=torch.bool), env.launcher.in_flight)
+    assert not torch.equal(env.perception.clutter, first)
+
+
+# ---------------------------------------------------------------------------- 7. Joint-CBF gate
+
+
+def test_joint_cbf_senses_within_range_and_uses_the_release_values():
+    from pacman_rl.envs.barriers import threat_gate
+
+    b = load_config("base.yaml").env.barriers
+    assert (b.buffer, b.joint_alpha, b.urgency_max, b.urgency_time, b.sensing_range) == (0.25, 1.5, 2.0, 0.4, 4.0)
+    live = torch.ones(3, dtype=torch.bool)
+    vel = torch.tensor([[-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0], [0.0, 0.0, -5.0]])
+    rel = torch.tensor([[3.0, 0.0, 0.5], [4.5, 0.0, 0.5], [1.0, 0.0, 0.5]])
+    assert threat_gate(live, vel, 0.5, rel, 4.0).tolist() == [True, False, False]  # too far; falling straight down
+
+
+# ---------------------------------------------------------------------------- 8. hits
+
+
+def _ball_at(env, world, pos, vel):
+    """Put world ``world``'s ball live at ``pos`` with ``vel`` (between steps)."""
+    th = Throws(torch.zeros(env.num_envs, 3), torch.zeros(env.num_envs, 3), torch.ones(env.num_envs),
+                torch.full((env.num_envs,), 0.1), torch.zeros(env.num_envs, dtype=torch.bool))
+    mask = torch.arange(env.num_envs) == world
+    env.launch(mask, th)
+    ix = env.sim.index
+    q, v = env.sim.qpos.clone(), env.sim.qvel.clone()
+    q[world, ix.ball_qpos.start : ix.ball_qpos.start + 3] = torch.tensor(pos)
+    v[world, ix.ball_qvel.start : ix.ball_qvel.start + 3] = torch.tensor(vel)
+    env.sim.qpos.copy_(q)
+    env.sim.qvel.copy_(v)
+    env._ball_vel_prev[world] = torch.tensor(vel)
+    env.sim.forward()
+
+
+def test_a_rolling_ball_hits_after_touching_the_floor_and_a_velocity_jump_is_a_hit():
+    env = DodgeEnv(cpu_config(2, "env.throws.standing_fraction=1.0", "env.reset_yaw=false"), freeze_robot=True)
+    _ball_at(env, 0, [0.9, 0.0, 0.1], [-4.0, 0.0, 0.0])  # rolling on the floor into the feet
+    _ball_at(env, 1, [0.0, 8.0, 1.5], [0.0, 2.0, 0.0])  # flying far from the robot
+    floor = hit0 = False
+    for k in range(30):
+        env.step(_zero(env))
+        floor |= bool(env.sim.ball_floor[0])
+        hit0 |= bool(env.last_hit[0])
+        assert not env.last_hit[1]
+        if hit0:
+            break
+    assert floor and hit0  # contact with the floor did not end the ball's live time
+    # a contact the list missed shows as a velocity jump with no floor contact
+    ix = env.sim.index
+    v = env.sim.qvel.clone()
+    v[1, ix.ball_qvel.start] += 3.0
+    env.sim.qvel.copy_(v)
+    env.step(_zero(env))
+    assert env.last_hit[1]
+
+
+def test_depth_below_the_near_plane_reads_far():
+    out = normalize_depth(torch.tensor([0.05, 0.1, 2.55, 9.0]), 0.1, 5.0)
+    torch.testing.assert_close(out, torch.tensor([1.0, 0.0, 0.5, 1.0]))
+
+
+# ---------------------------------------------------------------------------- 9 and 10: PPO, learning curves
+
+
+def test_learning_curve_values_are_ratios_over_the_iteration():
+    from pacman_rl.envs.dodge import CURVE_COUNTS
+    from pacman_rl.rl.train import learning_curve_values
+
+    steps = [{"curve/resolved": torch.tensor(2.0), "curve/survived": torch.tensor(1.0), "curve/hits": torch.tensor(1.0),
+              "curve/falls": torch.tensor(0.0), "curve/throw_steps": torch.tensor(4.0),
+              "curve/clearance_sum": torch.tensor(2.0), "curve/barrier_sum": torch.tensor(-1.0), "other": 1.0},
+             {"curve/resolved": torch.tensor(2.0), "curve/survived": torch.tensor(2.0), "curve/hits": torch.tensor(0.0),
+              "curve/falls": torch.tensor(0.0), "curve/throw_steps": torch.tensor(0.0),
+              "curve/clearance_sum": torch.tensor(0.0), "curve/barrier_sum": torch.tensor(0.0)}]
+    out = learning_curve_values(steps)
+    assert out["dodge/success_rate"] == 0.75 and out["dodge/throw_hit_rate"] == 0.25
+    assert out["dodge/throw_fall_rate"] == 0.0 and out["dodge/throws_resolved"] == 4.0
+    assert out["barrier/clearance_during_throws"] == 0.5 and out["barrier/link_cbf_during_throws"] == -0.25
+    assert steps[0] == {"other": 1.0} and steps[1] == {}  # raw sums are not logged as per-step means
+    none = [{k: torch.tensor(0.0) for k in CURVE_COUNTS}]
+    assert math.isnan(learning_curve_values(none)["dodge/success_rate"])
+
+
+CELLS = ["none_state", "link_cbf_state", "joint_cbf_state", "none_fixedcam", "link_cbf_fixedcam",
+         "joint_cbf_fixedcam", "none_gimbal", "link_cbf_gimbal", "joint_cbf_gimbal"]
+
+
+@pytest.mark.parametrize("cell", CELLS)
+def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys):
+    """A CPU smoke run of each grid cell (16 worlds, 2 iterations): the console and ``curve.csv``
+    carry the learning-curve fields; the std floor and the random episode start are in force."""
+    from pacman_rl.rl.train import CURVE_FIELDS, train
+
+    train(f"{cell}.yaml", [*TINY, "env.num_envs=16", "train.num_steps_per_env=24", "train.max_iterations=2",
+                           "env.throws.interval=[0.2,0.3]"], run_dir=str(tmp_path))
+    printed = capsys.readouterr().out
+    for field in ("dodge/success_rate", "dodge/throw_hit_rate", "dodge/throw_fall_rate", "dodge/throws_resolved",
+                  "barrier/clearance_during_throws", "amp/style_share"):
+        assert field in printed, field
+    rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
+    assert [int(r["iteration"]) for r in rows] == [0, 1] and tuple(rows[0]) == CURVE_FIELDS
+    assert int(rows[1]["env_steps"]) == 2 * 16 * 24
+    assert sum(float(r["throws_resolved"]) for r in rows) > 0
+    ckpt = torch.load(tmp_path / "latest.pt", weights_only=False)
+    assert ckpt["counters"]["env_steps"] == 2 * 16 * 24
+
+
+def test_std_floor_and_random_episode_start():
+    from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
+
+    cfg = load_config("none_state.yaml", [*TINY, "env.num_envs=16", "train.amp=false", "train.num_steps_per_env=2"])
+    rl = rsl_rl_config(cfg, None)
+    assert rl["actor"]["distribution_cfg"]["std_range"][0] == 0.05
+    env = DodgeEnv(cfg)
+    runner = PacmanRunner(env, rl, log_dir=None, device="cpu", cfg=cfg)
+    with torch.no_grad():
+        runner.alg.get_policy().distribution.std_param.fill_(0.01)
+    runner.alg.act(env.get_observations())
+    assert float(runner.alg.get_policy().output_std.detach().min()) == pytest.approx(0.05)
+    runner.learn(1, init_at_random_ep_len=cfg.train.random_episode_start)
+    assert env.episode_length_buf.unique().numel() > 4  # worlds no longer in step
