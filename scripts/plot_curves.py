@@ -1,0 +1,82 @@
+"""Learning curves of training runs: dodge success, hit and fall rate over the throws resolved in
+each iteration, against env steps and against wall-clock minutes, from ``curve.csv`` files.
+
+    python scripts/plot_curves.py policies/link_cbf_state/curve.csv [LABEL=]OTHER/curve.csv ... --out results/x.png
+
+Each argument is a ``curve.csv`` (``pacman-train`` writes one per run directory), optionally
+prefixed with ``LABEL=``; the curves of all arguments share the axes. ``--smooth K`` averages over
+K iterations (resolved-throw weighted) so the rates of small iterations do not dominate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+
+def read_curve(path: Path) -> dict[str, list[float]]:
+    rows = list(csv.DictReader(open(path)))
+    if not rows:
+        raise SystemExit(f"error: {path}: no rows")
+    return {k: [float(r[k]) if r[k] not in ("", "nan") else math.nan for r in rows] for k in rows[0]}
+
+
+def smoothed(rate: list[float], weight: list[float], k: int) -> list[float]:
+    """Weighted running mean over the last ``k`` iterations (NaN rates carry no weight)."""
+    out = []
+    for i in range(len(rate)):
+        num = den = 0.0
+        for j in range(max(0, i - k + 1), i + 1):
+            if not math.isnan(rate[j]) and weight[j] > 0:
+                num += rate[j] * weight[j]
+                den += weight[j]
+        out.append(num / den if den else math.nan)
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("curves", nargs="+", help="[LABEL=]path/to/curve.csv")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--smooth", type=int, default=10)
+    ap.add_argument("--title", default="")
+    args = ap.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=120, sharey=True)
+    for spec in args.curves:
+        label, _, path = spec.rpartition("=")
+        path = Path(path)
+        label = label or path.parent.name
+        c = read_curve(path)
+        x_steps = [s / 1e6 for s in c["env_steps"]]
+        x_min = [s / 60 for s in c["wall_seconds"]]
+        for key, style in (("success_rate", "-"), ("throw_hit_rate", "--"), ("throw_fall_rate", ":")):
+            y = [100 * v for v in smoothed(c[key], c["throws_resolved"], args.smooth)]
+            name = key.replace("throw_", "").replace("_rate", "")
+            for ax, x in zip(axes, (x_steps, x_min)):
+                line = ax.plot(x, y, style, label=f"{label}: {name}")
+                if key != "success_rate":
+                    line[0].set_color(ax.lines[-2 if key == "throw_hit_rate" else -3].get_color())
+    axes[0].set_xlabel("env steps (millions)")
+    axes[1].set_xlabel("wall-clock minutes of the run (GPU)")
+    axes[0].set_ylabel("% of the throws resolved per iteration")
+    for ax in axes:
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle(args.title or "learning curves (solid: dodge success, dashed: hit, dotted: fall)", fontsize=9)
+    fig.tight_layout()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
