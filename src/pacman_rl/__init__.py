@@ -11,3 +11,7 @@ __version__ = "0.1.0"
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 """Repository root (holds ``assets/``, ``configs/`` and ``motions/`` in a source checkout)."""
+
+VERBOSE = False
+"""Show library start-up messages (Warp's banner and CUDA-driver warning, rsl-rl's model summaries
+and git notes): set by ``--verbose``; quiet by default."""

@@ -20,25 +20,55 @@ def _fail(message: str) -> None:
 def _run(fn, args) -> None:
     from pacman_rl.sim.scene import AssetError
 
+    _quiet(getattr(args, "verbose", False))
     try:
         fn(args)
-    except (ConfigError, AssetError, FileNotFoundError, NotImplementedError, ValueError) as err:
+    except (ConfigError, AssetError, FileNotFoundError, FileExistsError, NotImplementedError, ValueError) as err:
         _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
 
 
-def train_main(argv=None) -> None:
+def _quiet(verbose: bool) -> None:
+    """Quiet by default: no GitPython refresh warning, no Warp start-up banner or CUDA-driver
+    warning on a machine without CUDA (``--verbose`` shows them)."""
+    import os
+
+    import pacman_rl
+
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+    pacman_rl.VERBOSE = verbose
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    return value
+
+
+def train_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO + AMP.")
     ap.add_argument("--config", required=True, help="YAML path, or a bare name in the project's configs/")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields")
+    ap.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                    help="override config fields (repeatable; later items win)")
     ap.add_argument("--run-dir", default=None, help="where checkpoints, logs and exports go")
-    ap.add_argument("--resume", default=None, help="checkpoint to resume from")
+    ap.add_argument("--resume", default=None, help="checkpoint to resume from (latest.pt, model_<it>.pt or resume.pt)")
+    ap.add_argument("--force", action="store_true", help="overwrite an existing run directory")
+    ap.add_argument("--verbose", action="store_true", help="show library start-up messages and model summaries")
+    return ap
+
+
+def train_main(argv=None) -> None:
     def run(args) -> None:
         from pacman_rl.rl.train import train
 
-        out = train(args.config, args.set, run_dir=args.run_dir, resume=args.resume)
+        out = train(args.config, args.set, run_dir=args.run_dir, resume=args.resume, force=args.force,
+                    verbose=args.verbose)
         print(f"run directory: {out}", flush=True)
 
-    _run(run, ap.parse_args(argv))
+    _run(run, train_parser().parse_args(argv))
     _exit_if_cuda()
 
 
@@ -62,7 +92,7 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--grid", default=None, help="runs directory: evaluate every cell of the grid")
     ap.add_argument("--regime", default=None, choices=["reset", "deployment", "both"],
                     help="default: both with --grid, else reset (both: only with --grid)")
-    ap.add_argument("--throws", type=int, default=100)
+    ap.add_argument("--throws", type=_positive_int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--num-envs", type=int, default=None)
@@ -70,12 +100,13 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--perception", default=None, choices=["state", "fixed_camera", "gimbal"],
                     help="observation to feed (default: the policy.json's, or state)")
     ap.add_argument("--walk-policy", default=None, help="deployment regime: export of configs/walk.yaml")
-    ap.add_argument("--rounds", type=int, default=12, help="deployment regime: throws per world")
+    ap.add_argument("--rounds", type=_positive_int, default=12, help="deployment regime: throws per world")
     ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun recording of the first throws")
     ap.add_argument("--record-throws", type=int, default=4, help="how many throws --record keeps")
     ap.add_argument("--jobs", type=int, default=1, help="--grid: entries evaluated at once (worker processes)")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
+    ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
         from pacman_rl.eval.benchmark import evaluate, run_grid

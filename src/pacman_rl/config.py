@@ -550,57 +550,80 @@ def _build(cls: type, data: dict, prefix: str, source: str):
     return cls(**kwargs)
 
 
-def config_from_dict(data: dict, source: str = "config") -> Config:
-    """Validate a nested mapping into a ``Config`` (unknown keys and wrong types raise)."""
+def config_from_dict(data: dict, source: str = "config", overridden: dict[str, str] | None = None) -> Config:
+    """Validate a nested mapping into a ``Config`` (unknown keys, wrong types and out-of-range
+    values raise). ``overridden`` maps dotted keys to the ``--set`` item that gave them, so an
+    error about such a key names the override instead of ``source``."""
+    overridden = overridden or {}
     cfg = _build(Config, data, "", source)
-    _check_ranges(cfg, source)
+    _check_ranges(cfg, lambda key: overridden.get(key, source))
     return cfg
 
 
-def _check_ranges(cfg: Config, source: str) -> None:
+def _check_ranges(cfg: Config, source_of) -> None:
     env, t = cfg.env, cfg.train
-    unit = lambda x: 0.0 <= x <= 1.0  # noqa: E731
-    checks = {
-        "env.num_envs": env.num_envs >= 1,
-        "env.history": env.history >= 1,
-        "sim.substeps": cfg.sim.substeps >= 1,
-        "sim.timestep": cfg.sim.timestep > 0,
-        "env.throws.standing_fraction": unit(env.throws.standing_fraction),
-        "env.throws.up_fraction": unit(env.throws.up_fraction),
-        "env.throws.max_flight": env.throws.max_flight > 0,
-        "env.camera.supersample": env.camera.supersample >= 1,
-        "env.camera.pool_percentile": unit(env.camera.pool_percentile),
-        "env.camera.far": env.camera.far > env.camera.near > 0.0,
-        "env.camera.frame_offsets": len(env.camera.frame_offsets) >= 1
-        and all(o >= 0 for o in env.camera.frame_offsets),
-        "env.camera.clutter_fraction": unit(env.camera.clutter_fraction),
-        "env.camera.clutter_size": env.camera.clutter_size[0] >= 1,
-        "env.home.fraction": unit(env.home.fraction),
-        "env.reference_init": unit(env.reference_init),
-        "train.amp_task_share": unit(t.amp_task_share),
-        "train.amp_pairs_per_env": t.amp_pairs_per_env >= 1,
-        "train.amp_num_batches": t.amp_num_batches >= 1,
-        "train.min_action_std": t.min_action_std > 0,
-    }
-    for key, ok in checks.items():
+    at_least_1, unit, positive = "must be ≥ 1", "must be in [0, 1]", "must be > 0"
+    checks = [
+        ("env.num_envs", env.num_envs >= 1, at_least_1),
+        ("env.history", env.history >= 1, at_least_1),
+        ("sim.substeps", cfg.sim.substeps >= 1, at_least_1),
+        ("sim.timestep", cfg.sim.timestep > 0, positive),
+        ("env.throws.standing_fraction", 0 <= env.throws.standing_fraction <= 1, unit),
+        ("env.throws.up_fraction", 0 <= env.throws.up_fraction <= 1, unit),
+        ("env.throws.max_flight", env.throws.max_flight > 0, positive),
+        ("env.camera.supersample", env.camera.supersample >= 1, at_least_1),
+        ("env.camera.pool_percentile", 0 <= env.camera.pool_percentile <= 1, unit),
+        ("env.camera.far", env.camera.far > env.camera.near > 0.0, "must be > env.camera.near > 0"),
+        ("env.camera.frame_offsets", len(env.camera.frame_offsets) >= 1 and all(o >= 0 for o in env.camera.frame_offsets),
+         "must be a non-empty list of offsets ≥ 0"),
+        ("env.camera.clutter_fraction", 0 <= env.camera.clutter_fraction <= 1, unit),
+        ("env.camera.clutter_size", env.camera.clutter_size[0] >= 1, "must be a pair of sizes ≥ 1"),
+        ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
+        ("env.reference_init", 0 <= env.reference_init <= 1, unit),
+        ("train.max_iterations", t.max_iterations >= 0, "must be ≥ 0"),
+        ("train.num_steps_per_env", t.num_steps_per_env >= 1, at_least_1),
+        ("train.save_interval", t.save_interval >= 1, at_least_1),
+        ("train.max_minutes", t.max_minutes >= 0, "must be ≥ 0 (0: no limit)"),
+        ("train.amp_task_share", 0 <= t.amp_task_share <= 1, unit),
+        ("train.amp_pairs_per_env", t.amp_pairs_per_env >= 1, at_least_1),
+        ("train.amp_num_batches", t.amp_num_batches >= 1, at_least_1),
+        ("train.min_action_std", t.min_action_std > 0, positive),
+    ]
+    for key, ok, rule in checks:
         if not ok:
-            raise ConfigError(f"{source}: {key}: value out of range")
+            section, _, name = key.rpartition(".")
+            value = getattr(_section(cfg, section), name)
+            raise ConfigError(f"{source_of(key)}: {key} = {_shown(value)} {rule}")
     for name, section in (("env.throws", env.throws), ("env.camera", env.camera),
                           ("env.randomization", env.randomization), ("env.walk", env.walk)):
         for f in dataclasses.fields(section):
             value = getattr(section, f.name)
             if isinstance(value, tuple) and len(value) == 2 and f.name != "frame_offsets" and value[0] > value[1]:
-                raise ConfigError(f"{source}: {name}.{f.name}: low {value[0]} > high {value[1]}")
+                key = f"{name}.{f.name}"
+                raise ConfigError(f"{source_of(key)}: {key}: low {value[0]} > high {value[1]}")
+
+
+def _section(cfg: Config, dotted: str):
+    node = cfg
+    for part in dotted.split(".") if dotted else ():
+        node = getattr(node, part)
+    return node
+
+
+def _shown(value) -> str:
+    return str(list(value)) if isinstance(value, tuple) else str(value)
 
 
 def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Load a YAML config (path or bare name in ``configs/``) and apply ``key=value`` overrides."""
+    """Load a YAML config (path or bare name in ``configs/``) and apply ``key=value`` overrides,
+    in order (a later override of the same key wins)."""
     data: dict = {}
     source = "overrides"
     if name is not None:
         path = resolve_config_path(name)
         data = _read_yaml(path)
         source = str(path)
+    overridden = {}
     for item in overrides:
         keys, value = _parse_override(item)
         node = data
@@ -610,7 +633,13 @@ def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str
                 raise ConfigError(f"--set {item!r}: '{k}' is not a section")
             node = nxt
         node[keys[-1]] = value
-    return config_from_dict(data, source)
+        overridden[".".join(keys)] = f"--set {item}"
+    return config_from_dict(data, source, overridden)
+
+
+def overridden_keys(overrides: list[str] | tuple[str, ...]) -> set[str]:
+    """The dotted keys that ``--set`` items name (e.g. to tell whether the user chose a value)."""
+    return {".".join(_parse_override(item)[0]) for item in overrides}
 
 
 def config_to_dict(cfg: Config) -> dict:

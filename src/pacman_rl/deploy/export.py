@@ -70,7 +70,15 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
         raise FileNotFoundError(f"policy not found: {path}")
     if not meta_path.is_file():
         raise FileNotFoundError(f"policy metadata not found: {meta_path} (exported beside policy.pt)")
-    meta = json.loads(meta_path.read_text())
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{meta_path}: not valid JSON ({err.msg} at line {err.lineno})") from None
     if meta.get("format") != POLICY_FORMAT:
         raise ValueError(f"{meta_path}: unknown format {meta.get('format')!r}, expected {POLICY_FORMAT}")
-    return torch.jit.load(str(path), map_location="cpu"), meta
+    try:
+        module = torch.jit.load(str(path), map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - truncated or not a TorchScript archive
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"cannot load policy {path} (truncated or not a TorchScript export?): {first}") from None
+    return module, meta

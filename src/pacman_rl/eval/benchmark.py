@@ -25,6 +25,26 @@ SETTLE_STEPS = 20
 """Control steps of standing before the throw (≥ 19 so the 18-steps-back depth frame is real)."""
 
 
+class Progress:
+    """A progress line at most every ``every_s`` seconds: ``label``, done / total and an ETA."""
+
+    every_s = 10.0
+
+    def __init__(self, label: str, total: int):
+        import time
+
+        self.label, self.total, self.clock = label, total, time.monotonic
+        self.start = self.shown = self.clock()
+
+    def __call__(self, done: int, what: str = "") -> None:
+        now = self.clock()
+        if now - self.shown < self.every_s or done >= self.total:
+            return
+        self.shown = now
+        eta = (now - self.start) / max(done, 1) * (self.total - done)
+        print(f"  {self.label}: {done}/{self.total}{what}, ETA {eta:.0f} s", flush=True)
+
+
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     """95 % Wilson score interval of a binomial proportion, as fractions."""
     if n == 0:
@@ -130,6 +150,8 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
     batch = min(num_envs or n, n)
     hits, falls = [], []
     env = None
+    steps = SETTLE_STEPS + TRIAL_STEPS + 2
+    progress = Progress("reset regime", n * steps)
     for start in range(0, n, batch):
         idx = torch.arange(start, min(start + batch, n))
         if env is None or len(idx) != env.num_envs:
@@ -153,6 +175,7 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
             fell |= open_ & in_window & env.last_fall & ~env.last_hit
             if on_step is not None:
                 on_step(env, step)
+            progress(start * steps + (step + 1) * len(idx), f" world-steps (throws {start + 1}–{start + len(idx)} of {n})")
         hits += hit.cpu().tolist()
         falls += fell.cpu().tolist()
     return Result(policy.spec, "reset", hits, falls)
@@ -220,9 +243,11 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     rows = torch.arange(n, device=dev)
     obs = env.get_observations()["actor"]
     max_steps = rounds * (walk_max_steps + SETTLE_DEPLOY_STEPS + TRIAL_STEPS) + 10
+    progress = Progress("deployment regime", n * rounds)
     for _ in range(max_steps):
         if (phase == DONE).all():
             break
+        progress(int(round_.sum()), " throws")
         st = env._state()
         env.commands.copy_(torch.where((phase == WALK).unsqueeze(-1),
                                        goto_command(st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw),
@@ -357,6 +382,8 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
             for regime in regimes:
                 entries.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
                                     use_filter=use_filter))
+    for i, entry in enumerate(entries):
+        entry["label"] = f"grid entry {i + 1}/{len(entries)}"
     run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
                             rounds=rounds, walk_path=str(walk_path) if walk_path else None)
     if jobs > 1:
@@ -383,6 +410,8 @@ def _grid_worker_init(jobs: int) -> None:
 def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: int | None, rounds: int,
                 walk_path: str | None) -> dict:
     """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
+    print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry['perception']} {entry['barrier']} ...",
+          flush=True)
     policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"])
     if entry["regime"] == "deployment":
         res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), deployment_worlds(len(throws), rounds),

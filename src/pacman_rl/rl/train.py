@@ -84,7 +84,8 @@ def rsl_rl_config(cfg: Config, amp_obs_dim: int | None) -> dict:
 
 
 class _BudgetSpent(Exception):
-    """Raised after an iteration's logging once ``train.max_minutes`` has passed."""
+    """Raised after an iteration's logging once ``train.max_minutes`` has passed (or, with an
+    argument, once a stop was requested): training saves and ends."""
 
 
 CURVE_RATES = {
@@ -126,15 +127,57 @@ class PacmanRunner(OnPolicyRunner):
     resume, and gloo on the CPU."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, cfg: Config,
-                 started: float | None = None):
+                 started: float | None = None, verbose: bool = False):
         """``started``: ``time.monotonic()`` at which ``train.max_minutes`` began (default: now)."""
         self.pacman_cfg = cfg
+        self.verbose = verbose
+        self.stop_request = None
+        """Set by ``train``: a ``_StopRequest`` whose signal ends training after an iteration."""
         self.started = time.monotonic() if started is None else started
         budget_s = 60.0 * cfg.train.max_minutes
         self.deadline = self.started + budget_s if budget_s > 0 else None
         self.wall_before = 0.0
         """Wall-clock seconds of earlier invocations of this run (restored on resume)."""
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        # the git state of this project (not of the installed rsl-rl) goes with each run, quietly
+        self.logger.git_status_repos = [str(PROJECT_ROOT)] if (PROJECT_ROOT / ".git").exists() else []
+        init_writer = self.logger.init_logging_writer
+
+        def quiet_init_writer():
+            import contextlib
+            import io
+
+            with contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO()):
+                init_writer()
+
+        self.logger.init_logging_writer = quiet_init_writer
+        self._progress_steps()
+
+    progress_every_s = 10.0
+    """Seconds between progress lines while an iteration collects (long CPU iterations; a GPU
+    iteration is over long before the first)."""
+
+    def _progress_steps(self) -> None:
+        """Count the collected steps of each iteration and print a progress line at most every
+        ``progress_every_s`` seconds."""
+        step = self.alg.process_env_step
+        per_iteration = self.cfg["num_steps_per_env"]
+        state = {"k": 0, "start": time.monotonic(), "shown": time.monotonic()}
+
+        def counted(*args, **kwargs):
+            if state["k"] == 0:
+                state["start"] = state["shown"] = time.monotonic()
+            step(*args, **kwargs)
+            state["k"] = (state["k"] + 1) % per_iteration
+            now = time.monotonic()
+            if state["k"] and now - state["shown"] >= self.progress_every_s:
+                state["shown"] = now
+                rate = state["k"] * self.env.num_envs / (now - state["start"])
+                eta = (per_iteration - state["k"]) * self.env.num_envs / rate
+                print(f"  iteration {self.current_learning_iteration + 1}: collecting, step {state['k']}/"
+                      f"{per_iteration}, {rate:,.0f} env steps/s, ETA {eta:.0f} s", flush=True)
+
+        self.alg.process_env_step = counted
 
     def _configure_multi_gpu(self) -> None:
         world = int(os.getenv("WORLD_SIZE", "1"))
@@ -167,6 +210,8 @@ class PacmanRunner(OnPolicyRunner):
             log(**kwargs)
             if logger.writer is not None:
                 self._append_curve(kwargs, curve)
+            if self.stop_request is not None and self.stop_request.signal is not None:
+                raise _BudgetSpent("interrupted")
             if self.deadline is not None:
                 spent = torch.tensor([float(time.monotonic() >= self.deadline)], device=self.device)
                 if self.is_distributed:  # every rank stops at the same iteration
@@ -177,12 +222,13 @@ class PacmanRunner(OnPolicyRunner):
         self.logger.log = log_with_curves
         try:
             super().learn(num_learning_iterations, init_at_random_ep_len)
-        except _BudgetSpent:
+        except _BudgetSpent as stop:
             if self.logger.writer is not None:
                 self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
                 self.logger.stop_logging_writer()
-            print(f"train.max_minutes={self.pacman_cfg.train.max_minutes:g} reached after iteration "
-                  f"{self.current_learning_iteration}", flush=True)
+            if not stop.args:
+                print(f"train.max_minutes={self.pacman_cfg.train.max_minutes:g} reached after iteration "
+                      f"{self.current_learning_iteration}", flush=True)
         finally:
             self.logger.log = log
 
@@ -225,6 +271,22 @@ class PacmanRunner(OnPolicyRunner):
         export_policy(actor, path.parent / "export" / path.stem, meta)
         export_policy(actor, path.parent / "export", meta)  # the latest checkpoint's export, kept current
 
+    def _check_shapes(self, path, loaded: dict) -> None:
+        """One line naming the group, the tensor and both shapes when a checkpoint's weights do
+        not fit this run's models (e.g. a camera cell's checkpoint resumed into a state cell)."""
+        saved = self.alg.save()
+        for group, state in saved.items():
+            if not group.endswith("_state_dict") or group.endswith("optimizer_state_dict") or group not in loaded:
+                continue
+            for name, here in state.items():
+                there = loaded[group].get(name)
+                if torch.is_tensor(here) and torch.is_tensor(there) and there.shape != here.shape:
+                    what = group.removesuffix("_state_dict")
+                    raise ValueError(f"checkpoint {path} does not fit this config: {what} {name} has shape "
+                                     f"{tuple(there.shape)} in the checkpoint, {tuple(here.shape)} here "
+                                     f"(trained for {loaded.get('pacman_config', {}).get('env', {}).get('perception', '?')} "
+                                     f"perception, this run has {self.pacman_cfg.env.perception})")
+
     def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None):
         """A full checkpoint or a compact ``resume.pt`` (then without optimiser state: the
         optimisers start afresh at the saved learning rate)."""
@@ -238,6 +300,7 @@ class PacmanRunner(OnPolicyRunner):
             if load_cfg is None:
                 load_cfg = {k.removesuffix("_state_dict"): True for k in loaded if k.endswith("_state_dict")}
                 load_cfg.update(iteration=True, optimizer=False)
+        self._check_shapes(path, loaded)
         try:
             resumed = self.alg.load(loaded, load_cfg, strict)
         except (RuntimeError, KeyError) as err:
@@ -320,11 +383,63 @@ def _device_for_rank(cfg: Config) -> Config:
     return dataclasses.replace(cfg, seed=cfg.seed + rank, device=device)
 
 
-def train(config: str, overrides: list[str], run_dir: str | None = None, resume: str | None = None) -> Path:
+CPU_WORLDS = 64
+"""Worlds trained when no CUDA device is found and the user did not choose ``env.num_envs``
+(8192 CPU worlds take minutes per iteration and gigabytes of memory)."""
+
+
+def _refuse_existing(out: Path, resume: str | None, force: bool) -> None:
+    """A run directory that already holds a run is only written again with --resume or --force."""
+    held = out.is_dir() and (any(out.glob("*.pt")) or any(out.glob("events.out.tfevents*")))
+    if not held or resume is not None:
+        return
+    if not force:
+        raise FileExistsError(f"run directory {out} already holds a run: pass --resume {out / 'latest.pt'} "
+                              "to continue it, or --force to start over in it")
+    for path in [*out.glob("*.pt"), *out.glob("events.out.tfevents*"), out / "curve.csv"]:
+        path.unlink(missing_ok=True)
+    shutil.rmtree(out / "export", ignore_errors=True)
+
+
+class _StopRequest:
+    """SIGINT / SIGTERM while training: the first asks to stop after the current iteration (and
+    save); a second abandons the iteration at once (the last checkpoint stays as it is)."""
+
+    def __init__(self):
+        self.signal: int | None = None
+        self._previous = {}
+
+    def __enter__(self):
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, sig, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = sig
+        print("stopping after this iteration (again to abandon it)", flush=True)
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def train(config: str, overrides: list[str], run_dir: str | None = None, resume: str | None = None,
+          force: bool = False, verbose: bool = False) -> Path:
     """Train and return the run directory."""
+    import contextlib
+    import io
+
     started = time.monotonic()  # train.max_minutes covers building the env and compiling kernels too
+    from pacman_rl.config import overridden_keys
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.envs.walk import WalkEnv
+    from pacman_rl.sim.batched import resolve_device
 
     cfg = load_config(config, overrides)
     if cfg.env.barrier == "joint_cbf_filter":
@@ -334,23 +449,53 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
         raise FileNotFoundError(f"checkpoint not found: {resume}")
     if cfg.train.teacher:
         _check_teacher(cfg)
-    cfg = _device_for_rank(cfg)
     rank = int(os.getenv("RANK", "0"))
-    env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, amp_features=cfg.train.amp and not cfg.train.teacher)
-    device = str(env.device)
-    if device == "cuda:0" and torch.cuda.current_device() != 0:
-        device = f"cuda:{torch.cuda.current_device()}"
     stem = Path(config).stem
     out = Path(run_dir) if run_dir else PROJECT_ROOT / "runs" / stem / time.strftime("%Y%m%d-%H%M%S")
     if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-    amp_dim = env.amp_obs_dim if env.amp else None
-    runner = PacmanRunner(env, rsl_rl_config(cfg, amp_dim), log_dir=str(out) if rank == 0 else None,
-                          device=device, cfg=cfg, started=started)
+        _refuse_existing(out, resume, force)
+    device_name = resolve_device(cfg.device)
+    note = None
+    if device_name == "cpu" and cfg.device == "auto":
+        note = "no CUDA device: training on the CPU"
+        if "env.num_envs" not in overridden_keys(overrides):
+            cfg.env.num_envs = CPU_WORLDS
+            note += f" with {CPU_WORLDS} worlds instead of the config's (set env.num_envs to choose)"
+    cfg = _device_for_rank(cfg)
+    hardware = torch.cuda.get_device_name() if device_name == "cuda" else "CPU"
+    print(f"pacman-train {config}: {device_name} ({hardware}), {cfg.env.num_envs} worlds, run directory {out}",
+          flush=True)
+    if note:
+        print(note, flush=True)
+    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+    with quiet:  # rsl-rl prints its model summaries and git notes
+        env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, amp_features=cfg.train.amp and not cfg.train.teacher)
+        device = str(env.device)
+        if device == "cuda:0" and torch.cuda.current_device() != 0:
+            device = f"cuda:{torch.cuda.current_device()}"
+        if rank == 0:
+            out.mkdir(parents=True, exist_ok=True)
+        amp_dim = env.amp_obs_dim if env.amp else None
+        runner = PacmanRunner(env, rsl_rl_config(cfg, amp_dim), log_dir=str(out) if rank == 0 else None,
+                              device=device, cfg=cfg, started=started, verbose=verbose)
     if resume is not None:
         runner.load(resume, map_location=device)
+        print(f"resumed {resume}: iteration {runner.current_learning_iteration}, "
+              f"{runner.logger.tot_timesteps:,} env steps so far", flush=True)
         runner.current_learning_iteration += 1  # the saved iteration is complete
     remaining = cfg.train.max_iterations - runner.current_learning_iteration
     if remaining > 0:
-        runner.learn(num_learning_iterations=remaining, init_at_random_ep_len=cfg.train.random_episode_start)
+        with _StopRequest() as stop:
+            runner.stop_request = stop
+            try:
+                runner.learn(num_learning_iterations=remaining, init_at_random_ep_len=cfg.train.random_episode_start)
+            except KeyboardInterrupt:
+                latest = out / "latest.pt"
+                print(f"abandoned iteration {runner.current_learning_iteration + 1}; "
+                      + (f"resume with: pacman-train --config {config} --run-dir {out} --resume {latest}"
+                         if latest.is_file() else "no checkpoint was written yet"), flush=True)
+                raise SystemExit(130) from None
+        if stop.signal is not None:
+            print(f"stopped after iteration {runner.current_learning_iteration}; resume with: pacman-train "
+                  f"--config {config} --run-dir {out} --resume {out / 'latest.pt'}", flush=True)
     return out

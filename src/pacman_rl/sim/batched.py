@@ -143,10 +143,37 @@ def _motor_command(
     dof_damping[w, dof] = friction_viscous[j] + friction_static[j] / friction_velocity * tanh_over_x
 
 
+def init_warp() -> None:
+    """Initialise Warp once. Unless ``pacman_rl.VERBOSE``: no start-up banner, and on a machine
+    where torch sees no CUDA device the native library's "could not find the CUDA driver" warning
+    (written straight to stderr while it loads) is dropped."""
+    import os
+
+    import pacman_rl
+
+    from warp._src import context
+
+    if context.runtime is not None:  # initialised already
+        return
+    wp.config.quiet = not pacman_rl.VERBOSE
+    if pacman_rl.VERBOSE or torch.cuda.is_available():
+        wp.init()
+        return
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def resolve_device(device: str) -> str:
     """``auto`` → ``cuda`` when a CUDA device is usable by both torch and warp, else ``cpu``."""
     if device not in ("auto", "cuda", "cpu"):
         raise ValueError(f"device: expected auto|cuda|cpu, got {device!r}")
+    init_warp()
     cuda_ok = torch.cuda.is_available() and wp.is_cuda_available()
     if device == "auto":
         return "cuda" if cuda_ok else "cpu"

@@ -1,0 +1,159 @@
+"""A new user's first hour on a CPU machine: honest defaults, progress, overrides that add up,
+interruption that keeps the work, one-line errors, quiet start-up, pinned installs."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+import torch
+
+from pacman_rl import PROJECT_ROOT
+from pacman_rl.config import ConfigError, load_config
+from pacman_rl.rl.train import CPU_WORLDS, train
+
+TINY = ["train.num_steps_per_env=2", "train.max_iterations=1", "train.actor_hidden_dims=[16]",
+        "train.critic_hidden_dims=[16]", "train.amp=false"]
+TRAIN = [shutil.which("pacman-train") or "pacman-train"]
+QUIET_ENV = dict(os.environ, OMP_NUM_THREADS="1")
+
+
+def test_cpu_default_is_a_cpu_sized_world_count(tmp_path, capsys):
+    train("link_cbf_state.yaml", TINY, run_dir=str(tmp_path / "auto"))
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == (f"pacman-train link_cbf_state.yaml: cpu (CPU), {CPU_WORLDS} worlds, run directory "
+                        f"{tmp_path / 'auto'}")
+    assert lines[1].startswith("no CUDA device: training on the CPU with 64 worlds")
+    train("link_cbf_state.yaml", [*TINY, "env.num_envs=6"], run_dir=str(tmp_path / "chosen"))
+    assert "cpu (CPU), 6 worlds" in capsys.readouterr().out  # the user's choice stands
+
+
+def test_progress_line_during_a_long_collection(tmp_path, capsys, monkeypatch):
+    from pacman_rl.eval.benchmark import Progress, evaluate
+    from pacman_rl.rl.train import PacmanRunner
+
+    monkeypatch.setattr(PacmanRunner, "progress_every_s", 0.0)
+    train("none_state.yaml", [*TINY, "env.num_envs=4", "train.num_steps_per_env=4"], run_dir=str(tmp_path / "r"))
+    out = capsys.readouterr().out
+    assert re.search(r"iteration 1: collecting, step 1/4, [\d,]+ env steps/s, ETA \d+ s", out), out
+    monkeypatch.setattr(Progress, "every_s", 0.0)
+    evaluate("statue", throws_n=4, device="cpu")
+    assert re.search(r"reset regime: \d+/568 world-steps \(throws 1–4 of 4\), ETA \d+ s", capsys.readouterr().out)
+
+
+def test_overrides_accumulate_and_name_themselves():
+    from pacman_rl.cli import train_parser
+
+    args = train_parser().parse_args(["--config", "x", "--set", "env.num_envs=16", "--set", "device=cpu",
+                                      "train.seed=1"])
+    assert args.set == ["env.num_envs=16", "device=cpu", "train.seed=1"]
+    cfg = load_config("link_cbf_state.yaml", ["env.num_envs=16", "device=cpu", "env.num_envs=32"])
+    assert (cfg.env.num_envs, cfg.device) == (32, "cpu")  # all applied, a later one wins
+    with pytest.raises(ConfigError, match=r"^--set env.reference_init=2: env.reference_init = 2.0 must be in \[0, 1\]$"):
+        load_config("link_cbf_state.yaml", ["env.reference_init=2"])
+
+
+def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
+    run = tmp_path / "run"
+    sets = ["env.num_envs=8", "train.num_steps_per_env=8", "train.max_iterations=1000", "train.save_interval=1000",
+            "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp_hidden_dims=[32]"]
+    proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", *sets],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=QUIET_ENV)
+    seen = []
+    for line in proc.stdout:  # wait until an iteration has finished, then interrupt
+        seen.append(line)
+        if "Learning iteration 1/" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    rest, _ = proc.communicate(timeout=300)
+    out = "".join(seen) + rest
+    assert proc.returncode == 0, out[-2000:]
+    match = re.search(r"stopped after iteration (\d+); resume with: (pacman-train .*)", out)
+    assert match and "Traceback" not in out, out[-2000:]
+    stopped = int(match.group(1))
+    assert (run / "latest.pt").is_file() and (run / "resume.pt").is_file()
+    saved = torch.load(run / "latest.pt", weights_only=False)
+    assert saved["iter"] == stopped and saved["counters"]["env_steps"] == (stopped + 1) * 64
+    # the run directory is now taken; the printed command continues it
+    again = subprocess.run([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run)],
+                           capture_output=True, text=True, env=QUIET_ENV)
+    assert again.returncode == 2 and "already holds a run: pass --resume" in again.stderr
+    resume = match.group(2).split()[1:]
+    done = subprocess.run([*TRAIN, *resume, "--set", *sets, f"train.max_iterations={stopped + 2}"],
+                          capture_output=True, text=True, env=QUIET_ENV, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert f"resumed {run / 'latest.pt'}: iteration {stopped}, {(stopped + 1) * 64:,} env steps so far" in done.stdout
+    final = torch.load(run / "latest.pt", weights_only=False)
+    assert final["iter"] == stopped + 1 and final["counters"]["env_steps"] == (stopped + 2) * 64
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "pacman_rl", *args], capture_output=True, text=True, env=QUIET_ENV,
+                          cwd=PROJECT_ROOT, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A state cell and a camera cell, one tiny iteration each."""
+    out = tmp_path_factory.mktemp("exported")
+    train("link_cbf_state.yaml", [*TINY, "device=cpu", "env.num_envs=2"], run_dir=str(out / "state"))
+    train("link_cbf_fixedcam.yaml", [*TINY, "device=cpu", "env.num_envs=2"], run_dir=str(out / "camera"))
+    return out
+
+
+def _one_line_error(proc, *words):
+    assert proc.returncode == 2, proc.stdout[-1000:] + proc.stderr[-1000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_bad_files_and_numbers_are_one_line_errors(exported, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(exported / "state" / "export", broken)
+    data = (broken / "policy.pt").read_bytes()
+    (broken / "policy.pt").write_bytes(data[: len(data) // 2])
+    _one_line_error(_cli("eval", "--policy", str(broken), "--throws", "2", "--device", "cpu"),
+                    "cannot load policy", "truncated")
+    half = tmp_path / "latest.pt"
+    half.write_bytes((exported / "state" / "latest.pt").read_bytes()[:1000])
+    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r1"), "--resume",
+                         str(half), "--set", "device=cpu", "env.num_envs=2", *TINY), "cannot read checkpoint")
+    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r2"), "--resume",
+                         str(exported / "camera" / "latest.pt"), "--set", "device=cpu", "env.num_envs=2", *TINY),
+                    "does not fit this config", "(1, 960) in the checkpoint, (1, 390) here",
+                    "trained for fixed_camera perception, this run has state")
+    for n in ("0", "-5"):
+        proc = _cli("eval", "--policy", "statue", "--throws", n)
+        assert proc.returncode == 2 and f"argument --throws: must be ≥ 1, got {n}" in proc.stderr
+
+
+def test_quiet_by_default_and_the_module_lists_its_commands():
+    proc = _cli("eval", "--policy", "statue", "--throws", "1", "--device", "cpu")
+    assert proc.returncode == 0 and proc.stdout.strip().startswith("success")
+    assert "Warp" not in proc.stderr and "git" not in proc.stderr.lower(), proc.stderr
+    helped = _cli("--help")
+    assert helped.returncode == 0 and all(w in helped.stdout for w in ("train", "eval", "play"))
+    assert _cli().returncode != 0
+
+
+def test_dependencies_are_bounded_and_pinned_for_ci():
+    project = tomllib.loads((PROJECT_ROOT / "pyproject.toml").read_text())["project"]
+    deps = project["dependencies"] + project["optional-dependencies"]["dev"]
+    pins = {re.split(r"==", line)[0].strip().lower() for line in (PROJECT_ROOT / "constraints.txt").read_text().splitlines()
+            if line.strip() and not line.startswith("#")}
+    for dep in deps:
+        name = re.split(r"[<>=!]", dep)[0].strip().lower()
+        assert "<" in dep or "==" in dep, f"{dep}: no upper bound"
+        if name != "torch":  # CPU torch is installed first, from the local wheel
+            assert name in pins, f"{name} is not pinned in constraints.txt"
+    assert "-c constraints.txt" in (PROJECT_ROOT / ".ci" / "run").read_text()
