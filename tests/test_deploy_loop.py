@@ -10,12 +10,13 @@ from conftest import cpu_config
 
 from pacman_rl.config import load_config
 from pacman_rl.deploy.backend import RobotState
-from pacman_rl.deploy.export import policy_metadata
+from pacman_rl.contract import policy_metadata
 from pacman_rl.deploy.loop import DeployLoop, projected_gravity_np
 from pacman_rl.deploy.mujoco_backend import MujocoBackend
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
-from pacman_rl.envs.dodge import DodgeEnv, actor_layout
+from pacman_rl.contract import actor_layout
+from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.launcher import seeded_throws
 from pacman_rl.robot import g1
 
@@ -39,11 +40,11 @@ def _export(tmp_path, perception: str, scale: float):
     return tmp_path
 
 
-def test_zero_action_loop_runs_at_50hz_without_overruns(tmp_path):
+def test_zero_action_loop_runs_at_50hz_without_deadline_misses(tmp_path):
     loop = DeployLoop(_export(tmp_path, "state", 0.0), MujocoBackend(), realtime=True)
     stats = loop.run(10.0)
     print(stats.summary())
-    assert len(stats.latencies) == 500 and stats.overruns == 0
+    assert len(stats.latencies) == 500 and stats.misses == 0
     assert np.allclose(np.stack(stats.targets), g1.DEFAULT_JOINT_POS)  # zero action = the default targets
 
 

@@ -14,13 +14,14 @@ import pytest
 import torch
 
 from pacman_rl.config import load_config
-from pacman_rl.deploy.export import policy_metadata
+from pacman_rl.contract import policy_metadata
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import GateConfig, PerceptionNode
 from pacman_rl.deploy.segmenter import ColorSegmenter, LearnedTrackerAdapter
 from pacman_rl.deploy.unitree import (HG_MOTOR_SLOTS, CommandError, G1LowLevel, SDKMissingError,
                                       crc32_mpeg2, unitree_crc32)
-from pacman_rl.envs.dodge import DodgeEnv, actor_layout
+from pacman_rl.contract import actor_layout
+from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.perception import FrameStack, normalize_depth, pool_low_percentile
 from pacman_rl.robot import g1
 

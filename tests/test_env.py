@@ -8,7 +8,8 @@ import pytest
 import torch
 from conftest import cpu_config
 
-from pacman_rl.envs.dodge import PROPRIO_TERMS, DodgeEnv, actor_layout, fall_state
+from pacman_rl.contract import PROPRIO_TERMS, actor_layout
+from pacman_rl.envs.dodge import DodgeEnv, fall_state
 from pacman_rl.envs.launcher import seeded_throws
 from pacman_rl.robot import g1
 from pacman_rl.rotations import yaw_quat

@@ -9,8 +9,8 @@ import torch
 
 from pacman_rl import cli
 from pacman_rl.config import load_config
-from pacman_rl.deploy.export import policy_metadata
-from pacman_rl.envs.dodge import actor_layout
+from pacman_rl.contract import policy_metadata
+from pacman_rl.contract import actor_layout
 from pacman_rl.eval.benchmark import Result, evaluate, wilson_interval
 from pacman_rl.robot import g1
 
@@ -102,7 +102,7 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
 
 
 def test_goto_command_points_home():
-    from pacman_rl.eval.benchmark import goto_command
+    from pacman_rl.switch import goto_command
 
     cmd = goto_command(torch.tensor([[1.0, 0.0], [0.0, 0.0]]), torch.tensor([0.0, 1.0]),
                        torch.zeros(2, 2), torch.zeros(2))

@@ -9,9 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import tomllib
-from pathlib import Path
 
 import pytest
 import torch

@@ -13,7 +13,8 @@ from conftest import cpu_config
 from rsl_rl.modules import EmpiricalNormalization
 
 from pacman_rl.config import ThrowCfg, load_config
-from pacman_rl.envs.dodge import DodgeEnv, goto_command
+from pacman_rl.envs.dodge import DodgeEnv
+from pacman_rl.switch import goto_command
 from pacman_rl.envs.launcher import Throws
 from pacman_rl.envs.perception import FRAME_H, FRAME_W, clutter_frames, normalize_depth, randomize_depth
 from pacman_rl.robot import g1

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from pacman_rl.config import ConfigError
-from pacman_rl.deploy.export import load_policy
+from pacman_rl.contract import load_policy
 from pacman_rl.rl.train import train
 
 TINY = ["device=cpu", "env.num_envs=8", "train.num_steps_per_env=4", "train.save_interval=1",

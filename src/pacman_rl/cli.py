@@ -134,33 +134,41 @@ def play_main(argv=None) -> None:
     ap.add_argument("--walk-policy", default=None)
     ap.add_argument("--backend", default="mujoco", choices=["mujoco", "unitree"])
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--throws", type=int, default=3, help="mujoco backend: seeded throws, one every --every s")
+    ap.add_argument("--throws", type=int, default=3, help="simulated robot: seeded throws, one every --every s")
     ap.add_argument("--every", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-realtime", action="store_true", help="run as fast as possible (timing still measured)")
-    ap.add_argument("--dry-run", action="store_true", help="unitree backend: validate packets, send nothing")
+    ap.add_argument("--dry-run", action="store_true",
+                    help="unitree backend: pack and validate every command, send nothing; a simulated G1 "
+                         "(CPU MuJoCo) stands in for the robot and its head camera")
     ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun log of targets, depth, mode, gates")
+    ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
+        from pacman_rl.contract import load_policy
         from pacman_rl.deploy.loop import DeployLoop
         from pacman_rl.envs.launcher import seeded_throws
 
-        if args.backend == "mujoco":
+        meta = load_policy(args.policy)[1]
+        sim = None
+        if args.backend == "mujoco" or args.dry_run:
             from pacman_rl.deploy.mujoco_backend import MujocoBackend
 
-            backend = MujocoBackend()
+            sim = MujocoBackend(gimbal=meta.get("perception") == "gimbal")
+        if args.backend == "mujoco":
+            backend = sim
         else:
-            from pacman_rl.deploy.export import load_policy
             from pacman_rl.deploy.unitree import G1LowLevel
 
-            backend = G1LowLevel(load_policy(args.policy)[1], dry_run=args.dry_run)
+            backend = G1LowLevel(meta, dry_run=args.dry_run, sim=sim,
+                                 camera=sim.camera if sim is not None else None)
         recorder = None
         if args.record:
             from pacman_rl.viz.record import LoopRecorder
 
             recorder = LoopRecorder(args.record)
         loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder)
-        times = [1.0 + args.every * k for k in range(args.throws)] if args.backend == "mujoco" else []
+        times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary())
 

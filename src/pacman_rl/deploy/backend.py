@@ -1,6 +1,10 @@
-"""The robot backend interface of the deploy loop: read the robot's state, send joint targets.
+"""The robot backend interface of the deploy loop: what a robot can give, read its state, send targets.
 
-Owns only the contract (``RobotState``, ``RobotBackend``). Implementations: the Unitree G1 over
+Owns only the contract (``RobotState``, ``BallState``, the capability names, ``RobotBackend``,
+``check_capabilities``). A backend declares its ``capabilities``: robot state (always), base pose,
+ball state, a depth camera with a ball mask, a gimbal angle, and (simulators) hit and fall events.
+The deploy loop checks a policy's needs against them at start and stops with one line naming what
+is missing; it never reaches into a backend's internals. Implementations: the Unitree G1 over
 ``unitree_sdk2py`` (``deploy/unitree.py``, with a dry-run mode), and a CPU MuJoCo backend. This
 module must not import the simulator or any SDK, so every deploy module can depend on it.
 
@@ -33,10 +37,68 @@ class RobotState:
     """(29,) estimated joint torques, N·m, where the backend reports them."""
 
 
+ROBOT_STATE = "robot_state"
+"""``read_state``: joint angles and velocities, IMU orientation and gyro (every backend)."""
+BASE_POSE = "base_pose"
+"""``base_pose``: the pelvis position and heading in the world (simulation, motion capture)."""
+BALL_STATE = "ball_state"
+"""``ball_state``: the ball relative to the pelvis (simulation, an external ball tracker)."""
+DEPTH_CAMERA = "depth_camera"
+"""``camera``: a depth image with the tracker's ball mask."""
+GIMBAL = "gimbal"
+"""``gimbal_angle``: the camera gimbal's pitch."""
+SIMULATED = "simulated"
+"""A simulated robot: ``throw`` launches a ball, ``events`` reports hits and falls."""
+
+
+@dataclass
+class BallState:
+    """The ball as the state-oracle policy sees it, and whether a thrown ball is in play."""
+
+    pos_h: np.ndarray
+    """(3,) ball position relative to the pelvis, heading frame, m."""
+    vel_h: np.ndarray
+    """(3,) ball velocity relative to the pelvis, heading frame, m/s."""
+    live: bool
+    """A thrown ball is in play."""
+
+
 class RobotBackend(ABC):
     """A robot the deploy loop can drive at the control rate: one ``read_state`` and one
     ``send_targets`` per control step. Position servo gains come from the policy (``policy.json``
-    ``kp``/``kd``); the backend applies them, the loop only sends targets."""
+    ``kp``/``kd``); the backend applies them, the loop only sends targets. The optional readings
+    are methods that a backend implements and lists in ``capabilities``."""
+
+    name = "robot"
+    """How messages name this backend ("the G1", "the MuJoCo robot")."""
+    capabilities: frozenset[str] = frozenset({ROBOT_STATE})
+    target_limits: np.ndarray | None = None
+    """(29, 2) rad: targets outside are refused by the robot, so the loop clips to them (None: the
+    robot takes any target; a simulator's joint limits act on the joints, as in training)."""
+
+    def base_pose(self) -> tuple[np.ndarray, float]:
+        """(xy (2,), yaw) of the pelvis in the world (``BASE_POSE``)."""
+        raise NotImplementedError(f"{self.name} has no base pose")
+
+    def ball_state(self) -> BallState:
+        """The ball relative to the pelvis (``BALL_STATE``)."""
+        raise NotImplementedError(f"{self.name} has no ball-state source")
+
+    def camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) depth in metres and (H, W) bool ball mask (``DEPTH_CAMERA``)."""
+        raise NotImplementedError(f"{self.name} has no depth camera")
+
+    def gimbal_angle(self) -> float:
+        """The gimbal's pitch, rad (``GIMBAL``)."""
+        raise NotImplementedError(f"{self.name} has no gimbal")
+
+    def events(self) -> dict[str, bool]:
+        """``{"hit": …, "fell": …}`` of the last step (``SIMULATED``)."""
+        raise NotImplementedError(f"{self.name} reports no hit or fall events")
+
+    def throw(self, throws, k: int = 0) -> None:
+        """Launch throw ``k`` of ``throws`` (a ``launcher.Throws``) at the robot now (``SIMULATED``)."""
+        raise NotImplementedError(f"{self.name} cannot throw balls")
 
     @abstractmethod
     def read_state(self) -> RobotState:
@@ -55,3 +117,30 @@ class RobotBackend(ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def policy_needs(meta: dict) -> dict[str, str]:
+    """Capability → why the policy of ``policy.json`` ``meta`` needs it."""
+    perception = meta.get("perception", "state")
+    needs = {}
+    if perception == "state":
+        needs[BALL_STATE] = "a state-oracle policy needs a ball-state source"
+    if perception in ("fixed_camera", "gimbal"):
+        needs[DEPTH_CAMERA] = f"a {perception} policy needs a depth camera with a ball mask"
+    if perception == "gimbal":
+        needs[GIMBAL] = "a gimbal policy needs the gimbal's angle"
+    return needs
+
+
+HOW_TO_SERVE = {
+    BALL_STATE: "use a camera policy, or give the backend an external ball tracker (ball_source)",
+    DEPTH_CAMERA: "give the backend a depth camera with a ball mask (camera)",
+    GIMBAL: "use a fixed-camera policy (the G1's head camera has no gimbal)",
+}
+
+
+def check_capabilities(meta: dict, backend: RobotBackend) -> None:
+    """One line naming what ``backend`` lacks to serve the policy of ``meta``, and how to fix it."""
+    for capability, why in policy_needs(meta).items():
+        if capability not in backend.capabilities:
+            raise ValueError(f"{why} on {backend.name}: {HOW_TO_SERVE[capability]}")

@@ -1,10 +1,14 @@
 """The 50 Hz deploy loop: exported policy (+ optional walk policy) driving a ``RobotBackend``.
 
-Owns the fixed-rate loop and its timing statistics, the observation of each policy (through
-``ObservationBuilder``, from ``policy.json`` alone), the perception node between camera and policy,
-the dodge ↔ walk switch with its 0.5 s joint-target blend and the automatic switch rules (walk
-home after a throw has passed, dodge when home and still), and the clean shutdown that ramps the
-targets to the default pose. It does not know how a backend talks to its robot.
+Owns the fixed-rate loop and its timing (mean and worst step latency, deadline misses: a step that
+overruns the period does not send its late target, the last one is held and the miss counted),
+the observation of each policy (through ``ObservationBuilder``, from ``policy.json`` alone), the
+perception node between camera and policy, the walk ↔ dodge switch (``switch.ModeSwitch``: the
+same rules, tolerances and 0.5 s blend as the benchmark's deployment regime), the base pose from a
+``PoseSource`` (ground truth where the backend has it, else leg odometry), and the clean shutdown
+that ramps the targets to the default pose. At start it checks the policy's needs against the
+backend's capabilities and stops with one line naming what is missing. It talks to a backend only
+through the ``RobotBackend`` contract, and imports neither warp nor mujoco_warp.
 """
 
 from __future__ import annotations
@@ -15,20 +19,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pacman_rl.deploy.backend import RobotBackend, RobotState
-from pacman_rl.deploy.export import load_policy
+from pacman_rl.contract import load_policy
+from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBackend, RobotState, check_capabilities
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
-from pacman_rl.rotations import projected_gravity, yaw_of
+from pacman_rl.deploy.pose import ExternalPose, LegOdometry, PoseSource
+from pacman_rl.rotations import projected_gravity
+from pacman_rl.switch import WALK, ModeSwitch
 
-BLEND_S = 0.5
-"""Walk ↔ dodge target blend, s."""
 SHUTDOWN_S = 1.0
 """Ramp to the default pose at shutdown, s."""
-HOME_POS, HOME_YAW, STILL_SPEED = 0.15, 0.2, 0.2
-"""Home: within this distance (m) and heading error (rad) of the station, base slower than this (m/s)."""
-PASSED_S = 0.5
-"""A throw has passed this long after the ball left play: walk home."""
 
 
 def projected_gravity_np(quat: np.ndarray) -> np.ndarray:
@@ -36,27 +36,29 @@ def projected_gravity_np(quat: np.ndarray) -> np.ndarray:
     return projected_gravity(torch.as_tensor(quat, dtype=torch.float64)).numpy()
 
 
-def yaw_np(quat: np.ndarray) -> float:
-    """Heading of one (4,) w x y z quaternion, rad (the training formula)."""
-    return float(yaw_of(torch.as_tensor(quat, dtype=torch.float64)))
-
-
 @dataclass
 class LoopStats:
-    """Per-step wall latency (policy + perception + backend step) and overruns of the period."""
+    """Per-step wall latency (policy + perception + backend step), deadline misses, and what happened."""
 
     latencies: list[float] = field(default_factory=list)
-    overruns: int = 0
+    misses: int = 0
+    """Steps that overran the control period (their target was not sent: the last one was held)."""
     targets: list[np.ndarray] = field(default_factory=list)
     observations: list[np.ndarray] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
     modes: list[str] = field(default_factory=list)
     blend: list[float] = field(default_factory=list)
+    throws: int = 0
+    hits: int = 0
+    falls: int = 0
+    switches: int = 0
+    """Walk ↔ dodge mode changes."""
 
     def summary(self) -> str:
         lat = 1e3 * np.array(self.latencies or [0.0])
-        return (f"{len(self.latencies)} steps, latency mean {lat.mean():.2f} ms, worst {lat.max():.2f} ms, "
-                f"overruns {self.overruns}")
+        line = (f"{len(self.latencies)} steps, latency mean {lat.mean():.2f} ms, worst {lat.max():.2f} ms, "
+                f"deadline misses {self.misses}, mode switches {self.switches}")
+        return line + (f", throws {self.throws}, hits {self.hits}, falls {self.falls}" if self.throws else "")
 
 
 class _Policy:
@@ -74,39 +76,59 @@ class _Policy:
 
 
 class DeployLoop:
-    """Drive ``backend`` with the dodge policy at ``policy`` (and a walk policy between throws)."""
+    """Drive ``backend`` with the dodge policy at ``policy`` (and a walk policy between throws).
 
-    def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None):
+    ``pose_source``: where the base is for the walk home; default: the backend's ground truth
+    (``BASE_POSE``) where it has one, else ``LegOdometry``.
+    """
+
+    def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None,
+                 pose_source: PoseSource | None = None):
         self.dodge = _Policy(policy)
         self.walk = _Policy(walk_policy) if walk_policy is not None else None
         self.backend = backend
         self.meta = self.dodge.meta
+        check_capabilities(self.meta, backend)
+        if self.walk is not None and self.walk.meta.get("perception") != "none":
+            raise ValueError(f"--walk-policy: a walk policy has perception 'none', "
+                             f"this one has {self.walk.meta.get('perception')!r}")
         self.dt = float(self.meta["control_dt"])
         self.realtime = realtime
         self.recorder = recorder
+        caps = backend.capabilities
         self.camera = self.meta["perception"] in ("fixed_camera", "gimbal")
         self.node = PerceptionNode(self.meta["depth"]) if self.camera else None
+        if self.node is not None:
+            self.node.warm_up(backend.camera()[0].shape)
+        self.pose = pose_source or (ExternalPose(backend.base_pose) if BASE_POSE in caps else LegOdometry())
+        self.switch = ModeSwitch(1, self.dt)
         self.stats = LoopStats()
-        self.mode = "dodge"
-        self.blend = 1.0  # weight of the dodge policy
         self.last_action = np.zeros(len(self.dodge.default))
-        self.home_xy: np.ndarray | None = None
+        self.last_target: np.ndarray | None = None
+        self.home_xy = np.zeros(2)
         self.home_yaw = 0.0
-        self._since_ball = 0.0
         self._started = False
         self.last_report = None
 
+    @property
+    def mode(self) -> str:
+        return "walk" if int(self.switch.mode[0]) == WALK else "dodge"
+
+    @property
+    def blend(self) -> float:
+        """Weight of the dodge policy's action."""
+        return float(self.switch.weight[0])
+
     # ------------------------------------------------------------------ observation terms
 
-    def _terms(self, state: RobotState, command: np.ndarray, policy: _Policy) -> dict:
+    def _terms(self, state: RobotState, command: np.ndarray, policy: _Policy, ball) -> dict:
         terms = {"base_ang_vel": state.gyro, "projected_gravity": projected_gravity_np(state.quat),
                  "command": command, "joint_pos": state.q - policy.default, "joint_vel": state.dq,
                  "last_action": self.last_action}
         if "gimbal_angle" in policy.meta["layout"]:
-            terms["gimbal_angle"] = np.array([getattr(self.backend, "gimbal_angle", lambda: 0.0)()])
+            terms["gimbal_angle"] = np.array([self.backend.gimbal_angle()])
         if policy.meta["perception"] == "state":
-            pos, vel = self.backend.ball_state_heading()
-            terms["ball_pos_h"], terms["ball_vel_h"] = pos, vel
+            terms["ball_pos_h"], terms["ball_vel_h"] = ball.pos_h, ball.vel_h
         return terms
 
     def _depth_frame(self, stamp: float):
@@ -116,74 +138,76 @@ class DeployLoop:
         frame, self.last_report = self.node.process(depth, mask, stamp, now=stamp)
         return frame
 
-    def _goto(self, state: RobotState) -> np.ndarray:
-        from pacman_rl.eval.benchmark import goto_command
-
-        pos = torch.tensor(self._base_xy(), dtype=torch.float32).unsqueeze(0)
-        cmd = goto_command(pos, torch.tensor([yaw_np(state.quat)]), torch.tensor(self.home_xy).unsqueeze(0).float(),
-                           torch.tensor([self.home_yaw]))
-        return cmd[0].numpy().astype(np.float64)
-
-    def _base_xy(self) -> np.ndarray:
-        return np.asarray(getattr(self.backend, "data").qpos[:2]) if hasattr(self.backend, "data") else np.zeros(2)
-
     # ------------------------------------------------------------------ one tick
 
     def step(self) -> np.ndarray:
         t0 = time.perf_counter()
         state = self.backend.read_state()
-        if self.home_xy is None:
-            self.home_xy, self.home_yaw = self._base_xy().copy(), yaw_np(state.quat)
+        caps = self.backend.capabilities
+        ball = self.backend.ball_state() if BALL_STATE in caps else None
         frame = self._depth_frame(state.stamp)
-        zero_cmd = np.zeros(3)
-        terms = self._terms(state, zero_cmd, self.dodge)
+        walking = self.walk is not None
+        if walking:
+            if not self._started:
+                self.pose.reset(state)
+            xy, yaw = self.pose.update(state)
+            if not self._started:
+                self.home_xy, self.home_yaw = xy.copy(), yaw
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
-        obs = build(terms, frame)
+        obs = build(self._terms(state, np.zeros(3), self.dodge, ball), frame)
         a_dodge = self.dodge.act(obs)
         action = a_dodge
-        if self.walk is not None:
-            walk_terms = self._terms(state, self._goto(state) if self.mode == "walk" else zero_cmd, self.walk)
-            walk_obs = (self.walk.builder.push if self._started else self.walk.builder.reset)(walk_terms)
-            a_walk = self.walk.act(walk_obs)
-            step = self.dt / BLEND_S
-            self.blend = min(1.0, self.blend + step) if self.mode == "dodge" else max(0.0, self.blend - step)
-            action = self.blend * a_dodge + (1 - self.blend) * a_walk
+        if walking:
+            t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1)  # noqa: E731
+            pos, yaw_t = t(xy), torch.tensor([yaw], dtype=torch.float32)
+            home, home_yaw = t(self.home_xy), torch.tensor([self.home_yaw], dtype=torch.float32)
+            command = self.switch.command(pos, yaw_t, home, home_yaw)[0].double().numpy()
+            walk_obs = (self.walk.builder.push if self._started else self.walk.builder.reset)(
+                self._terms(state, command, self.walk, ball))
+            action = self.switch.mix(t(a_dodge), t(self.walk.act(walk_obs)))[0].double().numpy()
         self._started = True
-        q_target = self.dodge.default + self.dodge.scale * action
-        self.backend.send_targets(q_target)
-        self.last_action = action
-        self._switch(state)
+        q_target = self._within_limits(self.dodge.default + self.dodge.scale * action)
         latency = time.perf_counter() - t0
+        late = self.realtime and latency > self.dt and self.last_target is not None
+        sent = self.last_target if late else q_target  # a late target is dropped: hold the last one
+        self.backend.send_targets(sent)
+        self.last_target = sent
+        self.last_action = action
+        if walking:
+            before = int(self.switch.mode[0])
+            live = ball.live if ball is not None else bool(self.last_report is not None and self.last_report.accepted)
+            self.switch.update(torch.tensor([live]), pos, yaw_t, home, home_yaw)
+            self.stats.switches += int(self.switch.mode[0]) != before
+        self._account(latency, late, sent, obs, a_dodge, frame)
+        if self.realtime and latency < self.dt:
+            time.sleep(self.dt - latency)
+        return sent
+
+    def _within_limits(self, q_target: np.ndarray) -> np.ndarray:
+        """Targets clipped to the backend's ``target_limits`` (a robot that refuses targets past
+        its joint limits); unchanged where it has none."""
+        limits = self.backend.target_limits
+        return q_target if limits is None else np.clip(q_target, limits[:, 0], limits[:, 1])
+
+    def _account(self, latency, late, target, obs, a_dodge, frame) -> None:
         st = self.stats
         st.latencies.append(latency)
-        st.overruns += latency > self.dt
-        st.targets.append(q_target)
+        st.misses += late
+        st.targets.append(target)
         st.observations.append(obs)
         st.actions.append(a_dodge)
         st.modes.append(self.mode)
         st.blend.append(self.blend)
+        if SIMULATED in self.backend.capabilities:
+            ev = self.backend.events()
+            st.hits += ev["hit"]
+            st.falls += ev["fell"]
         if self.recorder is not None:
-            self.recorder(self, obs, q_target, frame)
-        if self.realtime and latency < self.dt:
-            time.sleep(self.dt - latency)
-        return q_target
-
-    def _switch(self, state: RobotState) -> None:
-        """Walk home after a throw has passed; dodge when home and still."""
-        if self.walk is None:
-            return
-        in_flight = bool(getattr(self.backend, "ball_in_flight", False))
-        self._since_ball = 0.0 if in_flight else self._since_ball + self.dt
-        if self.mode == "dodge" and not in_flight and 0.0 < self._since_ball <= self.dt and len(self.stats.modes) > 1:
-            self.mode = "walk"
-        elif self.mode == "walk":
-            dist = np.linalg.norm(self._base_xy() - self.home_xy)
-            dyaw = abs((yaw_np(state.quat) - self.home_yaw + np.pi) % (2 * np.pi) - np.pi)
-            if dist < HOME_POS and dyaw < HOME_YAW and np.linalg.norm(state.dq) < 50 * STILL_SPEED:
-                self.mode = "dodge"
+            self.recorder(self, obs, target, frame)
 
     def run(self, seconds: float, throws=None, throw_times=()) -> LoopStats:
-        """Run for ``seconds`` of control; throw k of ``throws`` at ``throw_times[k]`` (backend time)."""
+        """Run for ``seconds`` of control; throw k of ``throws`` at ``throw_times[k]`` (backend time;
+        simulated backends only)."""
         pending = list(enumerate(throw_times))
         steps = int(round(seconds / self.dt))
         try:
@@ -192,6 +216,7 @@ class DeployLoop:
                 while pending and now >= pending[0][1] - 1e-9:
                     k, _ = pending.pop(0)
                     self.backend.throw(throws, k)
+                    self.stats.throws += 1
                 self.step()
         finally:
             self.shutdown()
@@ -199,9 +224,9 @@ class DeployLoop:
 
     def shutdown(self) -> None:
         """Ramp the targets linearly to the default pose over ``SHUTDOWN_S``, then close the backend."""
-        start = self.dodge.default + self.dodge.scale * self.last_action
+        start = self.last_target if self.last_target is not None else self.dodge.default
         n = max(1, int(round(SHUTDOWN_S / self.dt)))
         for i in range(1, n + 1):
             u = i / n
-            self.backend.send_targets((1 - u) * start + u * self.dodge.default)
+            self.backend.send_targets(self._within_limits((1 - u) * start + u * self.dodge.default))
         self.backend.close()

@@ -2,7 +2,9 @@
 depth image with a ball mask from MuJoCo's ray casting (``mj_multiRay``, no OpenGL), and a thrower
 that replays the benchmark's seeded throws.
 
-Implements ``RobotBackend``: each ``send_targets`` advances the simulation by one control step
+Implements ``RobotBackend`` with every capability (robot state, ground-truth base pose and ball
+state, the depth camera, the gimbal where the scene has one, hit and fall events): each
+``send_targets`` advances the simulation by one control step
 (``substeps`` physics steps, each preceded by the release's motor model ``g1.motor_command`` when
 ``SimCfg.motor_model`` is on), so the loop's clock is the simulation's. The camera sees what the
 training renderer sees: only the ball's geom group and the robot's collision group are traced.
@@ -16,19 +18,33 @@ import mujoco
 import numpy as np
 import torch
 
-from pacman_rl.config import SimCfg
-from pacman_rl.deploy.backend import RobotBackend, RobotState
+from pacman_rl.config import EnvCfg, SimCfg, ThrowCfg
+from pacman_rl.contract import gimbal_target
+from pacman_rl.deploy.backend import (BALL_STATE, BASE_POSE, DEPTH_CAMERA, GIMBAL, ROBOT_STATE, SIMULATED,
+                                      BallState, RobotBackend, RobotState)
+from pacman_rl.deploy.pose import yaw_of_quat
 from pacman_rl.envs.launcher import Throws, launch_state
+from pacman_rl.envs.rewards import fall_state
+from pacman_rl.rotations import projected_gravity
 from pacman_rl.robot import g1
 from pacman_rl.sim.scene import (BALL_GROUP, BALL_PARK, ROBOT_COLLISION_GROUP, SceneIndex, build_model,
                                  default_qpos)
 
 
 class MujocoBackend(RobotBackend):
-    """A G1 in CPU MuJoCo with a ray-cast depth camera and a seeded ball thrower."""
+    """A G1 in CPU MuJoCo with a ray-cast depth camera, an oracle-aimed gimbal (``gimbal=True``)
+    and a seeded ball thrower. A thrown ball is live for ``ThrowCfg.max_flight`` s, as in training:
+    any contact with the robot meanwhile is a hit, also after a bounce; then it is parked."""
+
+    name = "the MuJoCo robot"
 
     def __init__(self, sim_cfg: SimCfg | None = None, image_size: tuple[int, int] = (64, 36), gimbal: bool = False):
         self.cfg = sim_cfg or SimCfg()
+        self.capabilities = frozenset({ROBOT_STATE, BASE_POSE, BALL_STATE, DEPTH_CAMERA, SIMULATED}
+                                      | ({GIMBAL} if gimbal else set()))
+        self.gimbal = gimbal
+        self.env_cfg = EnvCfg()
+        self.live_time = ThrowCfg().max_flight
         self.model = build_model(self.cfg, gimbal=gimbal)
         self.data = mujoco.MjData(self.model)
         self.index = SceneIndex.from_model(self.model)
@@ -39,6 +55,7 @@ class MujocoBackend(RobotBackend):
         self._groups = np.zeros(6, dtype=np.uint8)
         self._groups[[BALL_GROUP, ROBOT_COLLISION_GROUP]] = 1
         self.ball_in_flight = False
+        self._torso = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
         self.reset()
 
     # ------------------------------------------------------------------ robot
@@ -49,6 +66,9 @@ class MujocoBackend(RobotBackend):
         self.data.ctrl[: g1.NUM_JOINTS] = g1.DEFAULT_JOINT_POS
         mujoco.mj_forward(self.model, self.data)
         self.ball_in_flight = False
+        self._thrown_at = 0.0
+        self._events = {"hit": False, "fell": False}
+        self._collapse = torch.zeros(1, dtype=torch.float64)
 
     def read_state(self) -> RobotState:
         d, ix = self.data, self.index
@@ -60,10 +80,18 @@ class MujocoBackend(RobotBackend):
         if q_target.shape != (g1.NUM_JOINTS,) or not np.isfinite(q_target).all():
             raise ValueError(f"q_target: expected 29 finite values, got shape {q_target.shape}")
         self.data.ctrl[: g1.NUM_JOINTS] = q_target
+        if self.gimbal:
+            self._aim_gimbal()
+        hit = False
         for _ in range(self.substeps):
             if self.cfg.motor_model:
                 self._apply_motor_model(q_target)
             mujoco.mj_step(self.model, self.data)
+            hit |= self.ball_in_flight and self.ball_hits_robot()
+        fell, self._collapse = fall_state(torch.tensor([self.data.qpos[2]]),
+                                          projected_gravity(torch.tensor(self.data.qpos[3:7]).unsqueeze(0)),
+                                          self._collapse, self.control_dt, self.env_cfg)
+        self._events = {"hit": bool(hit), "fell": bool(fell[0])}
         self._update_ball()
 
     def _apply_motor_model(self, q_target: np.ndarray) -> None:
@@ -94,16 +122,12 @@ class MujocoBackend(RobotBackend):
         self.model.geom_size[ix.ball_geom, 0] = float(one.radius[0])
         mujoco.mj_forward(self.model, d)
         self.ball_in_flight = True
+        self._thrown_at = float(d.time)
 
     def _update_ball(self) -> None:
-        if not self.ball_in_flight:
-            return
-        d, ix = self.data, self.index
-        for c in range(d.ncon):
-            con = d.contact[c]
-            if ix.ball_geom in (con.geom1, con.geom2) and ix.floor_geom in (con.geom1, con.geom2):
-                self.park_ball()
-                return
+        """Park the ball once its live time is over."""
+        if self.ball_in_flight and self.data.time - self._thrown_at > self.live_time:
+            self.park_ball()
 
     def park_ball(self) -> None:
         d, ix = self.data, self.index
@@ -149,12 +173,34 @@ class MujocoBackend(RobotBackend):
         mask = (geomid == self.index.ball_geom).reshape(self.height, self.width)
         return depth, mask
 
-    def ball_state_heading(self) -> tuple[np.ndarray, np.ndarray]:
-        """Oracle: ball position and velocity relative to the pelvis in the heading frame."""
+    # ------------------------------------------------------------------ the other capabilities
+
+    def ball_state(self) -> BallState:
+        """Ground truth: ball position and velocity relative to the pelvis in the heading frame."""
         d, ix = self.data, self.index
-        w, x, y, z = d.qpos[3:7]
-        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        yaw = yaw_of_quat(d.qpos[3:7])
         c, s = math.cos(yaw), math.sin(yaw)
         rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
         b, v = ix.ball_qpos.start, ix.ball_qvel.start
-        return rot @ (d.qpos[b : b + 3] - d.qpos[:3]), rot @ (d.qvel[v : v + 3] - d.qvel[:3])
+        return BallState(rot @ (d.qpos[b : b + 3] - d.qpos[:3]), rot @ (d.qvel[v : v + 3] - d.qvel[:3]),
+                         self.ball_in_flight)
+
+    def base_pose(self) -> tuple[np.ndarray, float]:
+        """Ground truth: pelvis xy and heading."""
+        return self.data.qpos[:2].copy(), yaw_of_quat(self.data.qpos[3:7])
+
+    def gimbal_angle(self) -> float:
+        if not self.gimbal:
+            raise NotImplementedError(f"{self.name} was built without a gimbal")
+        return float(self.data.qpos[self.index.gimbal_qpos])
+
+    def _aim_gimbal(self) -> None:
+        """The oracle aim of training (``contract.gimbal_target``) into the gimbal's servo target."""
+        d, ix = self.data, self.index
+        t = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64).unsqueeze(0)  # noqa: E731
+        pitch = gimbal_target(t(d.xpos[self._torso]), t(d.xquat[self._torso]), t(d.qpos[ix.ball_qpos][:3]),
+                              torch.tensor([self.ball_in_flight]), self.cfg)
+        d.ctrl[self.model.nu - 1] = float(pitch[0])
+
+    def events(self) -> dict[str, bool]:
+        return dict(self._events)

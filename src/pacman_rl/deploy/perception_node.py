@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import torch
 
-from pacman_rl.envs.perception import FRAME_H, FRAME_W, normalize_depth, pool_low_percentile
+from pacman_rl.contract import FRAME_H, FRAME_W, normalize_depth, pool_low_percentile
 
 
 @dataclass
@@ -134,6 +134,19 @@ class PerceptionNode:
         """(9, 16) the last output frame, normalised."""
         self._last_stamp = -math.inf
         self._looming: deque[tuple[float, float]] = deque()
+
+    def warm_up(self, shape: tuple[int, int]) -> None:
+        """Run the accepting path once on a synthetic ball of an (H, W) image, then forget it: the
+        first calls of the pooling and resizing kernels take milliseconds (8 ms seen here), which
+        belongs at start-up, not inside a control step."""
+        depth = np.full(shape, np.inf)
+        mask = np.zeros(shape, dtype=bool)
+        h, w = shape
+        depth[h // 2 - 1 : h // 2 + 1, w // 2 - 1 : w // 2 + 1] = 2.0
+        mask[h // 2 - 1 : h // 2 + 1, w // 2 - 1 : w // 2 + 1] = True
+        for k in range(2):
+            self.process(depth, mask, 0.02 * k, now=0.02 * k)
+        self.reset()
 
     # ------------------------------------------------------------------ pure steps
 

@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pacman_rl.deploy.backend import RobotBackend, RobotState
+from pacman_rl.deploy.backend import (BALL_STATE, DEPTH_CAMERA, ROBOT_STATE, SIMULATED, BallState, RobotBackend,
+                                      RobotState)
 from pacman_rl.robot import g1
 
 NUM_MOTORS = g1.NUM_JOINTS
@@ -162,11 +163,18 @@ class G1LowLevel(RobotBackend):
     (``np.clip(q, *joint_range.T)``) if the policy is allowed to ask past a limit.
     """
 
+    name = "the G1"
+
     def __init__(self, meta: dict, dry_run: bool = True, network_interface: str | None = None,
                  joint_range: np.ndarray | None = None, gain_factor: float = 1.0, domain_id: int = 0,
-                 state_timeout: float = 1.0):
+                 state_timeout: float = 1.0, camera=None, ball_source=None, sim: RobotBackend | None = None):
         """
         dry_run: pack and validate without the SDK and without sending.
+        camera: a callable giving (depth (H, W) m, ball mask (H, W) bool) — the head camera with its
+            ball tracker (or a recorded or simulated stream); gives the ``depth_camera`` capability.
+        ball_source: a callable giving a ``BallState`` (an external ball tracker): ``ball_state``.
+        sim: dry run only — a simulated robot standing in for the hardware: its state is read, and
+            every packed and validated command's targets are applied to it.
         network_interface: the robot's ethernet interface for DDS (e.g. "eth0"; None: SDK default).
         joint_range: (29, 2) limits, rad; None reads them from the project's G1 model.
         gain_factor: kp/kd may be at most this multiple of the actuator table's value (≥ 0 always).
@@ -182,6 +190,7 @@ class G1LowLevel(RobotBackend):
         self.joint_range = np.asarray(default_joint_range() if joint_range is None else joint_range, dtype=np.float64)
         if self.joint_range.shape != (NUM_MOTORS, 2):
             raise ValueError(f"joint_range shape {self.joint_range.shape}, expected ({NUM_MOTORS}, 2)")
+        self.target_limits = self.joint_range
         self.kp_max = gain_factor * g1.KP
         self.kd_max = gain_factor * g1.KD
         self.dry_run = dry_run
@@ -194,6 +203,12 @@ class G1LowLevel(RobotBackend):
         self._low_state = None
         self._sdk = None
         self._check_gains(self.kp, self.kd)
+        if sim is not None and not dry_run:
+            raise ValueError("G1LowLevel: sim= stands in for the robot in a dry run only")
+        self._camera, self._ball_source, self.sim = camera, ball_source, sim
+        self.capabilities = frozenset({ROBOT_STATE} | ({DEPTH_CAMERA} if camera is not None else set())
+                                      | ({BALL_STATE} if ball_source is not None else set())
+                                      | ({SIMULATED} if sim is not None else set()))
         if not dry_run:
             self._sdk = _import_sdk()
             if network_interface is None:
@@ -226,7 +241,8 @@ class G1LowLevel(RobotBackend):
             i = int(bad[0])
             raise CommandError(f"q_target of {g1.JOINT_NAMES[i]} is {q[i]} (not finite)")
         lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
-        bad = np.flatnonzero((q < lo) | (q > hi))
+        tol = 1e-6  # the wire format is float32: a target clipped to a limit may round past it by ~1e-7
+        bad = np.flatnonzero((q < lo - tol) | (q > hi + tol))
         if bad.size:
             i = int(bad[0])
             raise CommandError(f"q_target of {g1.JOINT_NAMES[i]} is {q[i]:.4f} rad, outside its limits "
@@ -282,6 +298,8 @@ class G1LowLevel(RobotBackend):
         if self.dry_run:
             self.sent.append(cmd)
             del self.sent[:-1000]
+            if self.sim is not None:
+                self.sim.send_targets(np.array([m.q for m in cmd.motor_cmd[:NUM_MOTORS]], dtype=np.float64))
             return
         if self._low_state is None:
             raise RuntimeError("G1LowLevel: no LowState_ received yet; call read_state() before send_targets()")
@@ -296,6 +314,8 @@ class G1LowLevel(RobotBackend):
     def read_state(self) -> RobotState:
         """Real: the latest ``LowState_`` (waits up to ``state_timeout`` for the first one). Dry run:
         the last commanded targets at rest, upright (the default pose before any command)."""
+        if self.dry_run and self.sim is not None:
+            return self.sim.read_state()
         if self.dry_run:
             q = (np.array([m.q for m in self.last_command.motor_cmd[:NUM_MOTORS]])
                  if self.last_command is not None else g1.DEFAULT_JOINT_POS.copy())
@@ -315,6 +335,24 @@ class G1LowLevel(RobotBackend):
                           gyro=np.array(s.imu_state.gyroscope, dtype=np.float64), stamp=time.monotonic(),
                           tau_est=np.array([m.tau_est for m in motors]))
 
+    def camera(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._camera is None:
+            return super().camera()
+        return self._camera()
+
+    def ball_state(self) -> BallState:
+        if self._ball_source is None:
+            return super().ball_state()
+        return self._ball_source()
+
+    def events(self) -> dict[str, bool]:
+        return self.sim.events() if self.sim is not None else super().events()
+
+    def throw(self, throws, k: int = 0) -> None:
+        if self.sim is None:
+            super().throw(throws, k)
+        self.sim.throw(throws, k)
+
     def damping_command(self) -> LowCmd:
         """Every motor enabled with kp = 0 and the table's kd: the robot goes limp but slowly."""
         cmd = LowCmd(mode_pr=MODE_PR, mode_machine=self.mode_machine)
@@ -328,6 +366,9 @@ class G1LowLevel(RobotBackend):
         if self._closed:
             return
         self._closed = True
+        if self.dry_run and self.sim is not None:  # the stand-in robot is not put limp
+            self.sim.close()
+            return
         if self.dry_run or self._low_state is not None:
             self._send(self.damping_command())
         if not self.dry_run:

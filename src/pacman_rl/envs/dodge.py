@@ -14,7 +14,6 @@ Observation groups (TensorDict keys):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -22,67 +21,19 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from pacman_rl.config import Config, EnvCfg
+from pacman_rl.config import Config
 from pacman_rl.envs import rewards as R
+from pacman_rl.envs.rewards import fall_state
 from pacman_rl.envs import barriers as B
 from pacman_rl.envs.launcher import Launcher, launch_state
-from pacman_rl.envs.perception import FRAME_SIZE, Perception
+from pacman_rl.contract import PROPRIO_TERMS, actor_layout, proprio_terms
+from pacman_rl.envs.perception import Perception
 from pacman_rl.robot import g1
 from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_mul, quat_to_matrix, rotate_inverse,
                                  rotate_yaw_inverse, velocity_at, yaw_of, yaw_quat)
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import build_model
-
-PROPRIO_TERMS: tuple[tuple[str, int], ...] = (
-    ("base_ang_vel", 3),
-    ("projected_gravity", 3),
-    ("command", 3),
-    ("joint_pos", g1.NUM_JOINTS),
-    ("joint_vel", g1.NUM_JOINTS),
-    ("last_action", g1.NUM_JOINTS),
-)
-"""Proprioceptive terms of one frame, in observation order (96 values)."""
-GIMBAL_TERM = ("gimbal_angle", 1)
-"""Appended to the proprioceptive frame in gimbal mode."""
-ORACLE_TERMS: tuple[tuple[str, int], ...] = (("ball_pos_h", 3), ("ball_vel_h", 3))
-
-
-def proprio_terms(perception: str) -> tuple[tuple[str, int], ...]:
-    """The proprioceptive terms of one frame for a perception mode."""
-    return PROPRIO_TERMS + ((GIMBAL_TERM,) if perception == "gimbal" else ())
-
-
-@dataclass(frozen=True)
-class Slot:
-    """Where a term sits in the flat actor vector: ``start`` and its (frames × dim) size."""
-
-    start: int
-    frames: int
-    dim: int
-
-    @property
-    def stop(self) -> int:
-        return self.start + self.frames * self.dim
-
-
-def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[int, ...] = (0, 3, 8, 18)
-                 ) -> dict[str, Slot]:
-    """Offsets of every actor term: history terms term-major (oldest → newest), then perception
-    (the oracle's ball state, or ``depth``: one 9 × 16 row-major frame per offset, newest first)."""
-    layout, offset = {}, 0
-    for name, dim in proprio_terms(perception):
-        layout[name] = Slot(offset, history, dim)
-        offset += history * dim
-    if perception == "state":
-        for name, dim in ORACLE_TERMS:
-            layout[name] = Slot(offset, 1, dim)
-            offset += dim
-    elif perception in ("fixed_camera", "gimbal"):
-        layout["depth"] = Slot(offset, len(frame_offsets), FRAME_SIZE)
-    elif perception != "none":
-        raise ValueError(f"env.perception: unknown mode {perception!r}")
-    return layout
-
+from pacman_rl.switch import goto_command
 
 TRIAL_STEPS = 120
 """Control steps from a launch in which a hit or a fall fails the throw (2.4 s, SPEC §4); the
@@ -92,42 +43,11 @@ CURVE_COUNTS = ("curve/resolved", "curve/survived", "curve/hits", "curve/falls",
 """Per-step sums in ``extras["log"]`` that ``pacman-train`` turns into per-iteration rates."""
 
 
-def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,
-                 gain: float = 1.0, heading_gain: float = 1.5, limits=(0.5, 0.3, 0.8),
-                 max_speed: float = math.inf) -> torch.Tensor:
-    """(N, 3) body-frame twist (vx, vy, ωz) toward the station: proportional on the position error
-    (heading frame) and on the heading error, clipped per axis to ``limits`` and the linear part's
-    norm to ``max_speed``."""
-    err = home_xy - pos_xy
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    ex, ey = c * err[:, 0] + s * err[:, 1], -s * err[:, 0] + c * err[:, 1]
-    dyaw = torch.atan2(torch.sin(home_yaw - yaw), torch.cos(home_yaw - yaw))
-    cmd = torch.stack([gain * ex, gain * ey, heading_gain * dyaw], dim=-1)
-    lim = torch.tensor(limits, device=cmd.device, dtype=cmd.dtype)
-    cmd = torch.maximum(torch.minimum(cmd, lim), -lim)
-    if math.isfinite(max_speed):
-        speed = cmd[:, :2].norm(dim=-1, keepdim=True)
-        cmd = torch.cat([cmd[:, :2] * (max_speed / speed.clamp_min(max_speed)), cmd[:, 2:]], dim=-1)
-    return cmd
-
-
 def _clone_tree(tree):
     """Copies of the tensors of a nested dict (the captured step's outputs are overwritten in place)."""
     if isinstance(tree, dict):
         return {k: _clone_tree(v) for k, v in tree.items()}
     return tree.clone() if isinstance(tree, torch.Tensor) else tree
-
-
-def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: torch.Tensor, dt: float,
-               cfg: EnvCfg) -> tuple[torch.Tensor, torch.Tensor]:
-    """SPEC §4 fall: tilt beyond ``fall_tilt``, pelvis below ``fall_height``, or below
-    ``collapse_height`` for longer than ``collapse_time``. Returns (fall (N,), new collapse timer (N,))."""
-    low = pelvis_z < cfg.collapse_height
-    collapse_time = torch.where(low, collapse_time + dt, torch.zeros_like(collapse_time))
-    tilted = -gravity_b[:, 2] < math.cos(math.radians(cfg.fall_tilt))
-    # compare in control steps so that 0.3 s is 15 steps exactly, not a float rounding of it
-    sustained = torch.round(collapse_time / dt) > round(cfg.collapse_time / dt)
-    return tilted | (pelvis_z < cfg.fall_height) | sustained, collapse_time
 
 
 class DodgeEnv(VecEnv):

@@ -10,7 +10,6 @@ nothing of rewards or policies. The pure functions (``pool_low_percentile``, ``r
 
 from __future__ import annotations
 
-import math
 
 import mujoco
 import mujoco_warp as mjw
@@ -19,14 +18,10 @@ import torch.nn.functional as F
 import warp as wp
 
 from pacman_rl.config import EnvCfg, PerceptionCfg, SimCfg
+from pacman_rl.contract import FRAME_H, FRAME_SIZE, FRAME_W, gimbal_target, normalize_depth, pool_low_percentile
 from pacman_rl.robot import g1
-from pacman_rl.rotations import quat_to_matrix
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, ROBOT_COLLISION_GROUP
-
-FRAME_W, FRAME_H = 16, 9
-FRAME_SIZE = FRAME_W * FRAME_H
-
 
 @wp.kernel
 def _mask_ball_depth(
@@ -45,30 +40,6 @@ def _mask_ball_depth(
         out[w, p] = d
     else:
         out[w, p] = far
-
-
-def pool_low_percentile(depth: torch.Tensor, factor: int, percentile: float) -> torch.Tensor:
-    """(N, 9k, 16k) → (N, 9, 16): the ``percentile`` quantile (near side) of each k × k block.
-
-    The k-th smallest value with k = ceil(percentile · factor²), at least 1: a ball covering that
-    many pixels of a block survives pooling; fewer stray pixels do not.
-    """
-    if factor == 1:
-        return depth
-    n, h, w = depth.shape
-    blocks = depth.reshape(n, h // factor, factor, w // factor, factor).permute(0, 1, 3, 2, 4)
-    blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
-    kth = max(1, math.ceil(percentile * factor * factor))
-    return blocks.kthvalue(kth, dim=-1).values
-
-
-def normalize_depth(depth: torch.Tensor, near: float, far: float) -> torch.Tensor:
-    """(clip(d, near, far) − near) / (far − near): ball pixels < 1, empty pixels exactly 1.
-
-    A reading below the near plane is no return (a stereo camera cannot range it): it reads far.
-    """
-    depth = torch.where(depth < near, torch.full_like(depth, far), depth)
-    return (depth.clamp(near, far) - near) / (far - near)
 
 
 def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: torch.Generator) -> torch.Tensor:
@@ -181,26 +152,6 @@ class DepthCamera:
         self.sim.run_graph("render", self._render)
         full = self.masked.view(-1, self.height, self.width)
         return pool_low_percentile(full, self.cfg.supersample, self.cfg.pool_percentile)
-
-
-def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_pos_w: torch.Tensor,
-                  active: torch.Tensor, sim_cfg: SimCfg, mount_t: torch.Tensor | None = None) -> torch.Tensor:
-    """Oracle aim (N,): gimbal pitch that puts the ball on the optical axis's elevation.
-
-    Elevation of the ball seen from the camera mount in the torso frame, minus the fixed 20° mount
-    pitch, clamped to ± gimbal_range; 0 (nominal) where no ball is in flight. ``mount_t``: the
-    mount position in the torso frame already on the device (the env passes it, so a captured
-    step makes no host copy).
-    """
-    rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
-    if mount_t is None:
-        mount_t = torso_pos_w.new_tensor(CAMERA_MOUNT_POS)  # a host copy: not inside a CUDA graph
-    mount = torso_pos_w + rot @ mount_t
-    rel_t = (rot.transpose(-1, -2) @ (ball_pos_w - mount).unsqueeze(-1)).squeeze(-1)
-    elevation = torch.atan2(rel_t[:, 2], rel_t[:, 0])
-    limit = math.radians(sim_cfg.gimbal_range)
-    pitch = (elevation - math.radians(sim_cfg.camera_pitch)).clamp(-limit, limit)
-    return torch.where(active, pitch, torch.zeros_like(pitch))
 
 
 class Perception:

@@ -1,4 +1,5 @@
-"""The reward table of SPEC §7: one small pure function of tensors per row.
+"""The reward table of SPEC §7: one small pure function of tensors per row; and the fall test of
+SPEC §4 (``fall_state``), which the fall row, the terminations and the simulated deploy robot read.
 
 Each function returns an unweighted (N,) term; ``DodgeEnv`` multiplies it by its weight from
 ``RewardCfg`` and by the control step. The barrier rows (Link-CBF, Joint-CBF) live with the
@@ -10,6 +11,8 @@ from __future__ import annotations
 import math
 
 import torch
+
+from pacman_rl.config import EnvCfg
 
 
 def distance_to_core(ball_pos_w: torch.Tensor, pelvis_pos_w: torch.Tensor, pelvis_vel_xy: torch.Tensor) -> torch.Tensor:
@@ -76,3 +79,15 @@ def track_ang_vel(command: torch.Tensor, base_ang_vel_b: torch.Tensor, sigma: fl
 def self_collision(self_contacts: torch.Tensor) -> torch.Tensor:
     """Number of self-contacts above the force threshold."""
     return self_contacts.float()
+
+
+def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: torch.Tensor, dt: float,
+               cfg: EnvCfg) -> tuple[torch.Tensor, torch.Tensor]:
+    """SPEC §4 fall: tilt beyond ``fall_tilt``, pelvis below ``fall_height``, or below
+    ``collapse_height`` for longer than ``collapse_time``. Returns (fall (N,), new collapse timer (N,))."""
+    low = pelvis_z < cfg.collapse_height
+    collapse_time = torch.where(low, collapse_time + dt, torch.zeros_like(collapse_time))
+    tilted = -gravity_b[:, 2] < math.cos(math.radians(cfg.fall_tilt))
+    # compare in control steps so that 0.3 s is 15 steps exactly, not a float rounding of it
+    sustained = torch.round(collapse_time / dt) > round(cfg.collapse_time / dt)
+    return tilted | (pelvis_z < cfg.fall_height) | sustained, collapse_time

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from pacman_rl.config import Config, load_config
-from pacman_rl.envs.dodge import TRIAL_STEPS, goto_command
+from pacman_rl.envs.dodge import TRIAL_STEPS
 from pacman_rl.envs.launcher import Throws, seeded_throws
 
 SETTLE_STEPS = 20
@@ -89,7 +89,7 @@ class PolicyAdapter:
         self.module = None
         self.meta: dict = {}
         if spec not in ("statue", "zero"):
-            from pacman_rl.deploy.export import load_policy
+            from pacman_rl.contract import load_policy
 
             self.module, self.meta = load_policy(spec)
         self.perception = perception or self.meta.get("perception", "state")
@@ -185,10 +185,6 @@ WALK_MAX_STEPS = 250
 """Deployment regime: at most 5 s of walking back to the station between throws."""
 SETTLE_DEPLOY_STEPS = 50
 """Deployment regime: 1 s of standing under the dodge policy before each throw."""
-BLEND_STEPS = 25
-"""Walk ↔ dodge switch: joint targets blended linearly over 0.5 s."""
-HOME_TOLERANCE = (0.15, 0.15, 0.2)
-"""Home when within this position error (m), heading error (rad) and speed (m/s)."""
 
 
 def deployment_throws(worlds: int, rounds: int, seed: int) -> Throws:
@@ -214,13 +210,18 @@ def deployment_worlds(throws_n: int, rounds: int) -> int:
 
 
 def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int, rounds: int = 12,
-                          device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS) -> Result:
-    """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN; between throws
-    the walk policy, commanded by a go-to controller, returns the robot to its station and heading
-    (at most 5 s), then 1 s of standing under the dodge policy, the throw, the 120-step trial. The
-    walk ↔ dodge switch blends joint targets over 0.5 s. A hit does not end the episode; a fall
-    respawns the robot at its station. Trial outcomes per throw; falls outside trials counted apart."""
+                          device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS,
+                          log: list | None = None) -> Result:
+    """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN; after each
+    120-step trial the walk ↔ dodge switch of the deploy loop (``switch.ModeSwitch``: the throw has
+    passed 0.5 s after the trial window, then the walk policy under the go-to controller until the
+    robot is at its station, at most 5 s), then 1 s of standing under the dodge policy, the throw,
+    the next trial; joint targets blend over 0.5 s. A hit does not end the episode; a fall respawns
+    the robot at its station. Trial outcomes per throw; falls outside trials counted apart.
+    ``log``: where given, one ``(ball_live, pos_xy, yaw, mode)`` tuple of world 0 is appended per
+    step (the switch's inputs and output, for replay against the deploy loop)."""
     from pacman_rl.envs.dodge import DodgeEnv
+    from pacman_rl.switch import DODGE, PASSED_S, WALK, ModeSwitch
 
     cfg = eval_config(dodge, worlds, device, seed)
     cfg.env.throws.standing_fraction = 1.0  # no timer throws: the protocol fires them
@@ -231,10 +232,11 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     walk.check_input(384)
     dev, n = env.device, worlds
     plan = deployment_throws(worlds, rounds, seed).to(dev)
-    WALK, SETTLE, TRIAL, DONE = 0, 1, 2, 3
+    SETTLE, TRIAL, BETWEEN, DONE = 0, 1, 2, 3
     phase = torch.full((n,), SETTLE, device=dev)  # the first throw starts from a clean stand
     timer = torch.zeros(n, dtype=torch.long, device=dev)
-    blend = torch.ones(n, device=dev)  # weight of the dodge policy
+    walked = torch.zeros(n, dtype=torch.long, device=dev)
+    switch = ModeSwitch(n, env.dt, dev)
     round_ = torch.zeros(n, dtype=torch.long, device=dev)
     hit_log = torch.zeros(n, rounds, dtype=torch.bool, device=dev)
     fall_log = torch.zeros_like(hit_log)
@@ -249,13 +251,8 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
             break
         progress(int(round_.sum()), " throws")
         st = env._state()
-        env.commands.copy_(torch.where((phase == WALK).unsqueeze(-1),
-                                       goto_command(st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw),
-                                       torch.zeros_like(env.commands)))
-        a_dodge, a_walk = dodge(obs), walk(obs[:, :384])
-        target = (phase == SETTLE) | (phase == TRIAL)
-        blend = (blend + torch.where(target, 1.0, -1.0) / BLEND_STEPS).clamp(0.0, 1.0)
-        actions = blend.unsqueeze(-1) * a_dodge + (1 - blend.unsqueeze(-1)) * a_walk
+        env.commands.copy_(switch.command(st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw))
+        actions = switch.mix(dodge(obs), walk(obs[:, :384]))
         obs_td, _, done, _ = env.step(actions)
         obs = obs_td["actor"]
         timer += 1
@@ -264,25 +261,31 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
         hit_log[rows, k] |= in_trial & env.last_hit
         fall_log[rows, k] |= in_trial & env.last_fall
         recovery_falls += (~in_trial & (phase != DONE) & env.last_fall).long()
-        # transitions
+        # the switch sees the trial window as the live ball; it decides when to walk and when home
         st = env._state()
-        speed = st["base_lin_vel_w"][:, :2].norm(dim=-1)
-        dpos = (st["pelvis_pos_w"][:, :2] - home_xy).norm(dim=-1)
-        dyaw = torch.atan2(torch.sin(st["yaw"] - home_yaw), torch.cos(st["yaw"] - home_yaw)).abs()
-        home = (dpos < HOME_TOLERANCE[0]) & (dyaw < HOME_TOLERANCE[1]) & (speed < HOME_TOLERANCE[2])
-        walk_over = (phase == WALK) & (home | (timer >= walk_max_steps))
+        pos = st["pelvis_pos_w"][:, :2]
+        walked += (switch.mode == WALK).long()
+        switch.force((switch.mode == WALK) & (walked >= walk_max_steps), DODGE)  # at most 5 s of walking
+        switch.teleported(done, pos)  # respawned at the station
+        mode = switch.update(in_trial, pos, st["yaw"], home_xy, home_yaw)
+        if log is not None:
+            log.append((bool(in_trial[0]), pos[0].tolist(), float(st["yaw"][0]), int(mode[0])))
         settle_over = (phase == SETTLE) & (timer >= SETTLE_DEPLOY_STEPS)
         trial_over = in_trial & ((timer >= TRIAL_STEPS) | fall_log[rows, k])
+        between_over = (phase == BETWEEN) & (mode == DODGE) & (switch.since_ball >= PASSED_S - 1e-9)
         if settle_over.any():
             env.launch(settle_over, plan.index((rows, k)))
         round_ += trial_over.long()
         finished = trial_over & (round_ >= rounds)
-        new_phase = torch.where(walk_over, SETTLE, phase)
-        new_phase = torch.where(settle_over, TRIAL, new_phase)
-        new_phase = torch.where(trial_over, WALK, new_phase)
+        new_phase = torch.where(settle_over, TRIAL, phase)
+        new_phase = torch.where(trial_over, BETWEEN, new_phase)
+        new_phase = torch.where(between_over, SETTLE, new_phase)
         new_phase = torch.where(finished, DONE, new_phase)
-        new_phase = torch.where(done & (new_phase == WALK), SETTLE, new_phase)  # respawned at the station
+        respawned = done & (new_phase == BETWEEN)  # a fall between throws: back at the station
+        new_phase = torch.where(respawned, SETTLE, new_phase)
+        switch.force(respawned, DODGE)
         timer = torch.where(new_phase != phase, torch.zeros_like(timer), timer)
+        walked = torch.where(new_phase != phase, torch.zeros_like(walked), walked)
         phase = new_phase
     hits = hit_log.flatten().cpu().tolist()
     falls = (fall_log & ~hit_log).flatten().cpu().tolist()

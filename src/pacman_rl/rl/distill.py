@@ -44,7 +44,7 @@ class TeacherPolicy(nn.Module):
     def __init__(self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str, output_dim: int,
                  path: str = ""):
         super().__init__()
-        from pacman_rl.deploy.export import load_policy
+        from pacman_rl.contract import load_policy
 
         self.groups = list(obs_groups[obs_set])
         self.module, self.meta = load_policy(resolve_teacher(path) / "policy.pt")

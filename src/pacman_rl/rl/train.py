@@ -22,7 +22,7 @@ from rsl_rl.runners import OnPolicyRunner
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import Config, ConfigError, config_to_dict, load_config
-from pacman_rl.deploy.export import export_policy, policy_metadata
+from pacman_rl.contract import export_policy, policy_metadata
 from pacman_rl.envs.dodge import CURVE_COUNTS
 
 

@@ -33,6 +33,8 @@ JOINT_NAMES: tuple[str, ...] = (
 """Policy joint order = MJCF depth-first order (29 names)."""
 NUM_JOINTS = len(JOINT_NAMES)
 
+CAMERA_MOUNT_POS = (0.08, 0.0, 0.45)
+"""Head camera position in the torso frame, m (SPEC §2)."""
 ROOT_BODY = "pelvis"
 TORSO_BODY = "torso_link"
 IMU_SITE = "imu_in_pelvis"

@@ -23,8 +23,7 @@ BALL_GEOM = "ball"
 FLOOR_GEOM = "floor"
 HEAD_CAMERA = "head_camera"
 GIMBAL_JOINT = "gimbal_pitch"
-CAMERA_MOUNT_POS = (0.08, 0.0, 0.45)
-"""Head camera position in the torso frame, m (SPEC §2)."""
+CAMERA_MOUNT_POS = g1.CAMERA_MOUNT_POS
 BALL_GROUP = 1
 """Geom group of the ball (the renderer traces this group and the robot's collision group)."""
 ROBOT_COLLISION_GROUP = 3

@@ -1,0 +1,202 @@
+"""The observation contract between training and the robot: the actor observation's layout (SPEC
+§5), the depth frame's size, pooling and normalisation, and the exported policy (TorchScript module
++ ``policy.json``).
+
+One home for these facts: the training environment, the benchmark and the deploy side all import
+them from here, so the robot builds exactly the observation the policy was trained on. This module
+must not import warp, mujoco_warp or mujoco — the robot's computer runs it beside the policy
+(a test imports the deploy side with those blocked). No ONNX. Files are written to a temporary
+name and renamed, so a reader never sees half a policy.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from pacman_rl.config import Config, SimCfg, config_to_dict
+from pacman_rl.robot import g1
+from pacman_rl.rotations import quat_to_matrix
+
+# ---------------------------------------------------------------------------- the actor layout
+
+PROPRIO_TERMS: tuple[tuple[str, int], ...] = (
+    ("base_ang_vel", 3),
+    ("projected_gravity", 3),
+    ("command", 3),
+    ("joint_pos", g1.NUM_JOINTS),
+    ("joint_vel", g1.NUM_JOINTS),
+    ("last_action", g1.NUM_JOINTS),
+)
+"""Proprioceptive terms of one frame, in observation order (96 values)."""
+GIMBAL_TERM = ("gimbal_angle", 1)
+"""Appended to the proprioceptive frame in gimbal mode."""
+ORACLE_TERMS: tuple[tuple[str, int], ...] = (("ball_pos_h", 3), ("ball_vel_h", 3))
+
+
+def proprio_terms(perception: str) -> tuple[tuple[str, int], ...]:
+    """The proprioceptive terms of one frame for a perception mode."""
+    return PROPRIO_TERMS + ((GIMBAL_TERM,) if perception == "gimbal" else ())
+
+
+@dataclass(frozen=True)
+class Slot:
+    """Where a term sits in the flat actor vector: ``start`` and its (frames × dim) size."""
+
+    start: int
+    frames: int
+    dim: int
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.frames * self.dim
+
+
+def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[int, ...] = (0, 3, 8, 18)
+                 ) -> dict[str, Slot]:
+    """Offsets of every actor term: history terms term-major (oldest → newest), then perception
+    (the oracle's ball state, or ``depth``: one 9 × 16 row-major frame per offset, newest first)."""
+    layout, offset = {}, 0
+    for name, dim in proprio_terms(perception):
+        layout[name] = Slot(offset, history, dim)
+        offset += history * dim
+    if perception == "state":
+        for name, dim in ORACLE_TERMS:
+            layout[name] = Slot(offset, 1, dim)
+            offset += dim
+    elif perception in ("fixed_camera", "gimbal"):
+        layout["depth"] = Slot(offset, len(frame_offsets), FRAME_SIZE)
+    elif perception != "none":
+        raise ValueError(f"env.perception: unknown mode {perception!r}")
+    return layout
+
+
+
+# ---------------------------------------------------------------------------- the depth frame
+
+FRAME_W, FRAME_H = 16, 9
+FRAME_SIZE = FRAME_W * FRAME_H
+
+
+
+def pool_low_percentile(depth: torch.Tensor, factor: int, percentile: float) -> torch.Tensor:
+    """(N, 9k, 16k) → (N, 9, 16): the ``percentile`` quantile (near side) of each k × k block.
+
+    The k-th smallest value with k = ceil(percentile · factor²), at least 1: a ball covering that
+    many pixels of a block survives pooling; fewer stray pixels do not.
+    """
+    if factor == 1:
+        return depth
+    n, h, w = depth.shape
+    blocks = depth.reshape(n, h // factor, factor, w // factor, factor).permute(0, 1, 3, 2, 4)
+    blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
+    kth = max(1, math.ceil(percentile * factor * factor))
+    return blocks.kthvalue(kth, dim=-1).values
+
+
+def normalize_depth(depth: torch.Tensor, near: float, far: float) -> torch.Tensor:
+    """(clip(d, near, far) − near) / (far − near): ball pixels < 1, empty pixels exactly 1.
+
+    A reading below the near plane is no return (a stereo camera cannot range it): it reads far.
+    """
+    depth = torch.where(depth < near, torch.full_like(depth, far), depth)
+    return (depth.clamp(near, far) - near) / (far - near)
+
+
+
+# ---------------------------------------------------------------------------- the gimbal's aim
+
+def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_pos_w: torch.Tensor,
+                  active: torch.Tensor, sim_cfg: SimCfg, mount_t: torch.Tensor | None = None) -> torch.Tensor:
+    """Oracle aim (N,): gimbal pitch that puts the ball on the optical axis's elevation.
+
+    Elevation of the ball seen from the camera mount in the torso frame, minus the fixed 20° mount
+    pitch, clamped to ± gimbal_range; 0 (nominal) where no ball is in flight. ``mount_t``: the
+    mount position in the torso frame already on the device (the env passes it, so a captured
+    step makes no host copy).
+    """
+    rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
+    if mount_t is None:
+        mount_t = torso_pos_w.new_tensor(g1.CAMERA_MOUNT_POS)  # a host copy: not inside a CUDA graph
+    mount = torso_pos_w + rot @ mount_t
+    rel_t = (rot.transpose(-1, -2) @ (ball_pos_w - mount).unsqueeze(-1)).squeeze(-1)
+    elevation = torch.atan2(rel_t[:, 2], rel_t[:, 0])
+    limit = math.radians(sim_cfg.gimbal_range)
+    pitch = (elevation - math.radians(sim_cfg.camera_pitch)).clamp(-limit, limit)
+    return torch.where(active, pitch, torch.zeros_like(pitch))
+
+
+# ---------------------------------------------------------------------------- the exported policy
+
+POLICY_FORMAT = "pacman_rl.policy/1"
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iteration: int) -> dict:
+    """The ``policy.json`` contents for a policy trained with ``cfg`` on an actor ``layout``."""
+    cam = cfg.env.camera
+    return {
+        "format": POLICY_FORMAT,
+        "iteration": iteration,
+        "perception": cfg.env.perception,
+        "barrier": cfg.env.barrier,
+        "obs_dim": obs_dim,
+        "history": cfg.env.history,
+        "layout": {name: {"start": s.start, "frames": s.frames, "dim": s.dim} for name, s in layout.items()},
+        "frame_offsets": list(cam.frame_offsets),
+        "depth": {"width": 16, "height": 9, "near": cam.near, "far": cam.far, "fovy": cfg.sim.camera_fovy,
+                  "pitch": cfg.sim.camera_pitch, "supersample": cam.supersample,
+                  "pool_percentile": cam.pool_percentile},
+        "joint_names": list(g1.JOINT_NAMES),
+        "default_joint_pos": g1.DEFAULT_JOINT_POS.tolist(),
+        "action_scale": g1.ACTION_SCALE.tolist(),
+        "kp": g1.KP.tolist(),
+        "kd": g1.KD.tolist(),
+        "effort_limit": g1.EFFORT_LIMIT.tolist(),
+        "control_dt": cfg.sim.timestep * cfg.sim.substeps,
+        "config": config_to_dict(cfg),
+    }
+
+
+def export_policy(actor, out_dir: Path, metadata: dict) -> Path:
+    """Write ``out_dir/policy.pt`` (TorchScript of ``actor.as_jit()``) and ``out_dir/policy.json``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    module = torch.jit.script(actor.as_jit().to("cpu").eval())
+    _atomic_write(out_dir / "policy.pt", lambda p: module.save(str(p)))
+    _atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(metadata, indent=1)))
+    return out_dir / "policy.pt"
+
+
+def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
+    """Load ``policy.pt`` and the ``policy.json`` beside it (one clear error when either is missing)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "policy.pt"
+    meta_path = path.with_name("policy.json")
+    if not path.is_file():
+        raise FileNotFoundError(f"policy not found: {path}")
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"policy metadata not found: {meta_path} (exported beside policy.pt)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{meta_path}: not valid JSON ({err.msg} at line {err.lineno})") from None
+    if meta.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{meta_path}: unknown format {meta.get('format')!r}, expected {POLICY_FORMAT}")
+    try:
+        module = torch.jit.load(str(path), map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - truncated or not a TorchScript archive
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"cannot load policy {path} (truncated or not a TorchScript export?): {first}") from None
+    return module, meta
