@@ -33,14 +33,14 @@ def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor,
                  gain: float = GOTO_GAIN, heading_gain: float = GOTO_HEADING_GAIN, limits=GOTO_LIMITS,
                  max_speed: float = math.inf) -> torch.Tensor:
     """(N, 3) body-frame twist (vx, vy, ωz) toward the station: proportional on the position error
-    (heading frame) and on the heading error, clipped per axis to ``limits`` and the linear part's
-    norm to ``max_speed``."""
+    (heading frame) and on the heading error, clipped per axis to ``limits`` (a tuple, or a (3,)
+    tensor on the device so a step makes no host copy) and the linear part's norm to ``max_speed``."""
     err = home_xy - pos_xy
     c, s = torch.cos(yaw), torch.sin(yaw)
     ex, ey = c * err[:, 0] + s * err[:, 1], -s * err[:, 0] + c * err[:, 1]
     dyaw = torch.atan2(torch.sin(home_yaw - yaw), torch.cos(home_yaw - yaw))
     cmd = torch.stack([gain * ex, gain * ey, heading_gain * dyaw], dim=-1)
-    lim = torch.tensor(limits, device=cmd.device, dtype=cmd.dtype)
+    lim = limits if torch.is_tensor(limits) else torch.tensor(limits, device=cmd.device, dtype=cmd.dtype)
     cmd = torch.maximum(torch.minimum(cmd, lim), -lim)
     if math.isfinite(max_speed):
         speed = cmd[:, :2].norm(dim=-1, keepdim=True)

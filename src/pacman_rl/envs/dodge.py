@@ -103,7 +103,11 @@ class DodgeEnv(VecEnv):
         self._soft_lo, self._soft_hi = mid - half, mid + half
         self._robot_nq = ix.ball_qpos.start  # robot coordinates come first in qpos/qvel
         self._robot_nv = ix.ball_qvel.start
-        self._park_offset = torch.tensor(env.throws.park_offset, **f32)
+        self._park_offset = torch.tensor(env.throws.park_offset[:2], **f32)
+        self._park_height = float(env.throws.park_offset[2])
+        self._unit_quat = torch.tensor([1.0, 0.0, 0.0, 0.0], **f32)
+        hc = env.home
+        self._home_limits = torch.tensor([math.inf, math.inf, hc.max_ang_vel], **f32)
         bc = env.barriers
         self.link_table = B.LinkTable.from_model(self.sim.mj_model, ix, margin=bc.margin,
                                                  spacing=bc.point_spacing, device=dev)
@@ -387,7 +391,7 @@ class DodgeEnv(VecEnv):
             return
         st = self._state()
         cmd = goto_command(st["pelvis_pos_w"][:, :2], st["yaw"], self.home_xy, self.home_yaw, hc.kp, hc.kp,
-                           (math.inf, math.inf, hc.max_ang_vel), hc.max_lin_vel)
+                           self._home_limits, hc.max_lin_vel)
         self.commands.copy_(torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd)))
 
     def _trials(self, hit, fall, fire, done, live) -> dict[str, torch.Tensor]:
@@ -431,10 +435,9 @@ class DodgeEnv(VecEnv):
 
     def _park_qpos(self, home_xy: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
         """(N, 7) qpos of a ball out of play: home + ``throws.park_offset``, lying on the floor."""
-        off = self._park_offset
-        z = torch.clamp(radius, min=float(off[2])).unsqueeze(-1)  # (N, 1)
-        quat = torch.tensor([1.0, 0.0, 0.0, 0.0], device=self.device).expand(home_xy.shape[0], 4)
-        return torch.cat([home_xy + off[:2], z, quat], dim=-1)
+        z = torch.clamp(radius, min=self._park_height).unsqueeze(-1)  # (N, 1)
+        quat = self._unit_quat.expand(home_xy.shape[0], 4)
+        return torch.cat([home_xy + self._park_offset, z, quat], dim=-1)
 
     def _write_ball(self, fire, pos_w, vel_w, radius, park) -> None:
         ix = self.sim.index
