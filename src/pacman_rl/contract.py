@@ -37,6 +37,9 @@ PROPRIO_TERMS: tuple[tuple[str, int], ...] = (
 GIMBAL_TERM = ("gimbal_angle", 1)
 """Appended to the proprioceptive frame in gimbal mode."""
 ORACLE_TERMS: tuple[tuple[str, int], ...] = (("ball_pos_h", 3), ("ball_vel_h", 3))
+"""The state oracle's perception part: ball position and velocity in the heading frame."""
+DEPTH_SLOT = "depth"
+"""The camera policies' perception part: one frame per offset."""
 
 
 def proprio_terms(perception: str) -> tuple[tuple[str, int], ...]:
@@ -70,7 +73,7 @@ def actor_layout(history: int, perception: str = "state", frame_offsets: tuple[i
             layout[name] = Slot(offset, 1, dim)
             offset += dim
     elif perception in ("fixed_camera", "gimbal"):
-        layout["depth"] = Slot(offset, len(frame_offsets), FRAME_SIZE)
+        layout[DEPTH_SLOT] = Slot(offset, len(frame_offsets), FRAME_SIZE)
     elif perception != "none":
         raise ValueError(f"env.perception: unknown mode {perception!r}")
     return layout
@@ -136,7 +139,7 @@ def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_po
 POLICY_FORMAT = "pacman_rl.policy/1"
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
     os.replace(tmp, path)
@@ -173,8 +176,8 @@ def export_policy(actor, out_dir: Path, metadata: dict) -> Path:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     module = torch.jit.script(actor.as_jit().to("cpu").eval())
-    _atomic_write(out_dir / "policy.pt", lambda p: module.save(str(p)))
-    _atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(metadata, indent=1)))
+    atomic_write(out_dir / "policy.pt", lambda p: module.save(str(p)))
+    atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(metadata, indent=1)))
     return out_dir / "policy.pt"
 
 

@@ -63,8 +63,8 @@ class ModeSwitch:
     dodge once it is at the station (``at_home``, the speed taken from the pose's change since the
     last update, so any pose source will do). ``force`` sets modes from outside (a protocol's
     time-out), ``teleported`` forgets the last pose (a respawn).
-    ``blend`` moves each robot's dodge weight toward its mode by ``dt / BLEND_S`` per step;
-    ``mix`` combines two action batches with it.
+    ``mix`` moves each robot's dodge weight toward its mode by ``dt / BLEND_S`` per step and
+    combines two action batches with it.
     """
 
     def __init__(self, n: int, dt: float, device="cpu"):

@@ -111,9 +111,7 @@ class MujocoBackend(RobotBackend):
         """Launch throw ``k`` of ``throws`` at the robot's current pose (no velocity lead)."""
         d, ix = self.data, self.index
         one = throws.index(slice(k, k + 1))
-        quat = torch.tensor(d.qpos[3:7]).unsqueeze(0)
-        w, x, y, z = quat[0]
-        yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)).reshape(1)
+        yaw = torch.tensor([yaw_of_quat(d.qpos[3:7])], dtype=torch.float64)
         pos, vel, _ = launch_state(one, torch.tensor(d.qpos[:2]).unsqueeze(0), yaw, None, self.cfg.timestep)
         b, v = ix.ball_qpos.start, ix.ball_qvel.start
         d.qpos[b : b + 3] = pos[0].numpy()

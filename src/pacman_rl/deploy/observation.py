@@ -6,7 +6,7 @@ newest first), exactly as training's ``DodgeEnv`` builds its ``actor`` group. It
 policy metadata — never the training environment, the simulator or torch state — so it runs on the
 robot's computer beside a TorchScript policy.
 
-Slot names (from ``envs.dodge``): every layout entry is a history term except the perception part,
+Slot names (from ``contract``): every layout entry is a history term except the perception part,
 ``depth`` (camera policies: ``len(frame_offsets)`` frames of 144 values, row-major 9 × 16) or the
 oracle's ``ball_pos_h`` / ``ball_vel_h`` (state policies: one frame each).
 """
@@ -17,9 +17,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-DEPTH_SLOT = "depth"
-ORACLE_SLOTS = ("ball_pos_h", "ball_vel_h")
-DEPTH_FRAME_SIZE = 16 * 9
+from pacman_rl.contract import DEPTH_SLOT, FRAME_H, FRAME_SIZE, FRAME_W, ORACLE_TERMS
+
+ORACLE_SLOTS = tuple(name for name, _ in ORACLE_TERMS)
 
 
 def _as_array(value, name: str) -> np.ndarray:
@@ -72,14 +72,14 @@ class ObservationBuilder:
         if self.uses_depth:
             offsets = tuple(int(o) for o in meta.get("frame_offsets", ()))
             _, frames, dim = self.layout[DEPTH_SLOT]
-            if len(offsets) != frames or dim != DEPTH_FRAME_SIZE:
+            if len(offsets) != frames or dim != FRAME_SIZE:
                 raise ValueError(f"policy metadata: depth slot is {frames} × {dim} but frame_offsets "
-                                 f"{list(offsets)} × {DEPTH_FRAME_SIZE} expected")
+                                 f"{list(offsets)} × {FRAME_SIZE} expected")
             if min(offsets) < 0:
                 raise ValueError(f"policy metadata: negative frame offset in {list(offsets)}")
             self.frame_offsets = offsets
         self._ring_len = max(self.frame_offsets) + 1 if self.uses_depth else 1
-        self._ring = np.ones((self._ring_len, DEPTH_FRAME_SIZE), dtype=np.float32)  # newest at _head
+        self._ring = np.ones((self._ring_len, FRAME_SIZE), dtype=np.float32)  # newest at _head
         self._head = 0
         self._hist = {n: np.zeros((history, d), dtype=np.float32) for n, d in self.history_terms.items()}
         self._started = False
@@ -119,8 +119,9 @@ class ObservationBuilder:
         if depth_frame is None:
             raise ValueError("depth frame: None, but this policy reads a (9, 16) normalised depth frame")
         frame = _as_array(depth_frame, "depth")
-        if frame.shape not in ((9, 16), (DEPTH_FRAME_SIZE,)):
-            raise ValueError(f"depth frame: shape {tuple(frame.shape)}, expected (9, 16) or ({DEPTH_FRAME_SIZE},)")
+        if frame.shape not in ((FRAME_H, FRAME_W), (FRAME_SIZE,)):
+            raise ValueError(f"depth frame: shape {tuple(frame.shape)}, expected ({FRAME_H}, {FRAME_W}) or "
+                             f"({FRAME_SIZE},)")
         if not np.all(np.isfinite(frame)):
             raise ValueError("depth frame: non-finite value (the perception node outputs far = 1.0, never NaN)")
         return frame.reshape(-1).astype(np.float32)

@@ -15,14 +15,15 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 
 import numpy as np
+import torch
 
 from pacman_rl.deploy.backend import RobotState
+from pacman_rl.rotations import yaw_of
 
 
 def yaw_of_quat(quat: np.ndarray) -> float:
-    """Heading of a (4,) w x y z quaternion, rad (the training env's ``rotations.yaw_of``)."""
-    w, x, y, z = (float(v) for v in quat)
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    """Heading of one (4,) w x y z quaternion, rad: the training env's ``rotations.yaw_of``."""
+    return float(yaw_of(torch.as_tensor(np.asarray(quat), dtype=torch.float64)))
 
 
 class PoseSource(ABC):

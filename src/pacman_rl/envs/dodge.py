@@ -144,7 +144,6 @@ class DodgeEnv(VecEnv):
         self._foot_geoms = torch.as_tensor(np.concatenate(ix.foot_geoms), device=dev)
         self._torso = int(mujoco.mj_name2id(self.sim.mj_model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY))
         self._torso_ipos = self.sim.body_ipos[0, self._torso].clone()
-        self._foot_friction = self.sim.geom_friction[0, self._foot_geoms, 0].clone()
         f = lambda v: torch.tensor(v, **f32)  # noqa: E731
         self._push_lin, self._push_ang, self._com_offset = f(rc.push_lin_vel), f(rc.push_ang_vel), f(rc.torso_com_offset)
 

@@ -22,7 +22,7 @@ from rsl_rl.runners import OnPolicyRunner
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import Config, ConfigError, config_to_dict, load_config
-from pacman_rl.contract import export_policy, policy_metadata
+from pacman_rl.contract import atomic_write, export_policy, policy_metadata
 from pacman_rl.envs.dodge import CURVE_COUNTS
 
 
@@ -55,12 +55,13 @@ def rsl_rl_config(cfg: Config, amp_obs_dim: int | None) -> dict:
     actor = dict(model(t.actor_hidden_dims), distribution_cfg={"class_name": "GaussianDistribution",
                                                                  "init_std": t.init_noise_std,
                                                                  "std_range": [t.min_action_std, 1e6]})
+    runner = {"num_steps_per_env": t.num_steps_per_env, "save_interval": t.save_interval, "logger": "tensorboard",
+              "check_for_nan": True}
     if t.teacher:  # DAgger: the student has the actor's network and observation, the teacher is an export
         from pacman_rl.rl.distill import resolve_teacher
 
         return {
-            "num_steps_per_env": t.num_steps_per_env,
-            "save_interval": t.save_interval,
+            **runner,
             "obs_groups": {"student": ["actor"], "teacher": ["teacher"]},
             "algorithm": {"class_name": "pacman_rl.rl.distill:DAgger", "num_learning_epochs": t.distill_epochs,
                           "gradient_length": 1, "learning_rate": t.distill_learning_rate,
@@ -68,19 +69,22 @@ def rsl_rl_config(cfg: Config, amp_obs_dim: int | None) -> dict:
                           "mix_iterations": t.teacher_mix_iterations},
             "student": actor,
             "teacher": {"class_name": "pacman_rl.rl.distill:TeacherPolicy", "path": str(resolve_teacher(t.teacher))},
-            "logger": "tensorboard",
-            "check_for_nan": True,
         }
     return {
-        "num_steps_per_env": t.num_steps_per_env,
-        "save_interval": t.save_interval,
+        **runner,
         "obs_groups": {"actor": ["actor"], "critic": ["critic"]},  # asymmetric actor-critic
         "algorithm": algorithm,
         "actor": actor,
         "critic": model(t.critic_hidden_dims),
-        "logger": "tensorboard",
-        "check_for_nan": True,
     }
+
+
+def _quiet_stdout(verbose: bool):
+    """A context that swallows library prints on stdout unless ``verbose``."""
+    import contextlib
+    import io
+
+    return contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
 
 
 class _BudgetSpent(Exception):
@@ -144,10 +148,7 @@ class PacmanRunner(OnPolicyRunner):
         init_writer = self.logger.init_logging_writer
 
         def quiet_init_writer():
-            import contextlib
-            import io
-
-            with contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO()):
+            with _quiet_stdout(verbose):
                 init_writer()
 
         self.logger.init_logging_writer = quiet_init_writer
@@ -261,11 +262,9 @@ class PacmanRunner(OnPolicyRunner):
                              "wall_seconds": self.wall_seconds}
         saved["learning_rate"] = float(self.alg.learning_rate)
         path = Path(path)
-        _atomic_save(saved, path)
-        latest_tmp = path.with_name("latest.pt.tmp")
-        shutil.copyfile(path, latest_tmp)
-        os.replace(latest_tmp, path.with_name("latest.pt"))
-        _atomic_save(compact_checkpoint(saved), path.with_name("resume.pt"))
+        atomic_write(path, lambda p: torch.save(saved, p))
+        atomic_write(path.with_name("latest.pt"), lambda p: shutil.copyfile(path, p))
+        atomic_write(path.with_name("resume.pt"), lambda p: torch.save(compact_checkpoint(saved), p))
         meta = policy_metadata(self.pacman_cfg, self.env.layout, self.env.num_actor_obs, self.current_learning_iteration)
         actor = self.alg.get_policy()
         export_policy(actor, path.parent / "export" / path.stem, meta)
@@ -322,12 +321,6 @@ class PacmanRunner(OnPolicyRunner):
 RESUME_FORMAT = "pacman_rl.resume/1"
 RESUME_LIMIT_BYTES = 5 * 2**20
 """A compact resume file stays under this (5 MiB), so every trained cell can live in the repo."""
-
-
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _is_normaliser(key: str) -> bool:
@@ -432,9 +425,6 @@ class _StopRequest:
 def train(config: str, overrides: list[str], run_dir: str | None = None, resume: str | None = None,
           force: bool = False, verbose: bool = False) -> Path:
     """Train and return the run directory."""
-    import contextlib
-    import io
-
     started = time.monotonic()  # train.max_minutes covers building the env and compiling kernels too
     from pacman_rl.config import overridden_keys
     from pacman_rl.envs.dodge import DodgeEnv
@@ -467,8 +457,7 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
           flush=True)
     if note:
         print(note, flush=True)
-    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
-    with quiet:  # rsl-rl prints its model summaries and git notes
+    with _quiet_stdout(verbose):  # rsl-rl prints its model summaries and git notes
         env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, amp_features=cfg.train.amp and not cfg.train.teacher)
         device = str(env.device)
         if device == "cuda:0" and torch.cuda.current_device() != 0:
