@@ -22,6 +22,7 @@ from pacman_rl.deploy.unitree import (HG_MOTOR_SLOTS, CommandError, G1LowLevel, 
                                       crc32_mpeg2, unitree_crc32)
 from pacman_rl.contract import actor_layout
 from pacman_rl.envs.dodge import DodgeEnv
+from pacman_rl.envs.observations import term_major_permutation
 from pacman_rl.envs.perception import FrameStack, normalize_depth, pool_low_percentile
 from pacman_rl.robot import g1
 
@@ -308,7 +309,7 @@ def test_observation_builder_term_major_history_and_depth_ring(perception):
         # training's own frame-major → term-major permutation gives the same proprio block
         frames_major.append(np.concatenate([np.float32(terms[n]) for n in names]))
         window = [frames_major[max(len(frames_major) - hist + f, 0)] for f in range(hist)]
-        perm = DodgeEnv._term_major_permutation(tuple(b.history_terms.items()), hist).numpy()
+        perm = term_major_permutation(tuple(b.history_terms.items()), hist).numpy()
         proprio_len = sum(d for d in b.history_terms.values()) * hist
         assert np.array_equal(obs[:proprio_len], np.concatenate(window)[perm])
 

@@ -24,7 +24,7 @@ def _actor_after(env, mutate) -> torch.Tensor:
     """The actor vector of world 0 after ``mutate(env)``, history filled with that one frame."""
     mutate(env)
     env.sim.forward()
-    return env._observations(torch.ones(env.num_envs, dtype=torch.bool))["actor"][0].clone()
+    return env.observations.build(env._state(), torch.ones(env.num_envs, dtype=torch.bool))["actor"][0].clone()
 
 
 def test_actor_layout_offsets():
@@ -102,25 +102,26 @@ def test_each_term_moves_only_its_slice(env):
 
 def test_history_is_term_major_oldest_first(env):
     env.actions.zero_()
-    env._observations(torch.ones(2, dtype=torch.bool))
+    env.observations.build(env._state(), torch.ones(2, dtype=torch.bool))
     for k in range(1, 4):  # three more frames with last_action[0] = 1, 2, 3
         env.actions[:, 0] = float(k)
-        obs = env._observations(torch.zeros(2, dtype=torch.bool))["actor"]
+        obs = env.observations.build(env._state(), torch.zeros(2, dtype=torch.bool))["actor"]
     slot = env.layout["last_action"]
     frames = obs[0, slot.start : slot.stop].reshape(slot.frames, slot.dim)[:, 0]
     assert frames.tolist() == [0.0, 1.0, 2.0, 3.0]
-    obs = env._observations(torch.tensor([True, False]))["actor"]  # reset fills with the newest frame
+    obs = env.observations.build(env._state(), torch.tensor([True, False]))["actor"]  # reset fills with the newest frame
     frames0 = obs[0, slot.start : slot.stop].reshape(slot.frames, slot.dim)[:, 0]
     frames1 = obs[1, slot.start : slot.stop].reshape(slot.frames, slot.dim)[:, 0]
     assert frames0.tolist() == [3.0] * 4 and frames1.tolist() == [1.0, 2.0, 3.0, 3.0]
 
 
-def test_critic_has_actor_plus_privileged(env):
+def test_critic_reads_actor_plus_privileged(env):
+    from pacman_rl.envs.observations import CRITIC_GROUPS
+
     obs = env.get_observations()
-    actor, critic = obs["actor"], obs["critic"]
-    assert torch.equal(critic[:, : actor.shape[1]], actor)
+    assert CRITIC_GROUPS == ("actor", "privileged")
     links = len(env.sim.index.robot_bodies) - 1
-    assert critic.shape[1] == actor.shape[1] + 3 + 3 + 1 + 1 + 3 + links * (3 + 6 + 3 + 3)
+    assert obs["privileged"].shape[1] == 3 + 3 + 1 + 1 + 3 + links * (3 + 6 + 3 + 3)
 
 
 def test_fall_by_height_tilt_and_sustained_collapse():
@@ -244,7 +245,7 @@ def test_captured_warp_graphs_match_python_launches(perception):
         actions = 0.3 * torch.randn(4, 29, generator=gen)
         obs_c, rew_c, done_c, _ = captured.step(actions)
         obs_e, rew_e, done_e, _ = eager.step(actions)
-        assert torch.equal(obs_c["actor"], obs_e["actor"]) and torch.equal(obs_c["critic"], obs_e["critic"])
+        assert torch.equal(obs_c["actor"], obs_e["actor"]) and torch.equal(obs_c["privileged"], obs_e["privileged"])
         assert torch.equal(rew_c, rew_e) and torch.equal(done_c, done_e)
         assert torch.equal(captured.last_hit, eager.last_hit)
         hits += int(eager.last_hit.sum())

@@ -121,7 +121,7 @@ def test_walk_home_command_is_a_clipped_p_controller():
     env.sim.qpos.copy_(q)
     env._update_commands(torch.zeros(2, dtype=torch.bool))
     torch.testing.assert_close(env.commands, torch.tensor([[-0.6, 0.0, 0.0], [0.0, 0.0, 0.0]]), atol=1e-4, rtol=0)
-    obs = env._observations(torch.ones(2, dtype=torch.bool))["actor"]
+    obs = env.observations.build(env._state(), torch.ones(2, dtype=torch.bool))["actor"]
     s = env.layout["command"]
     assert obs[0, s.stop - 3] == pytest.approx(-0.6, abs=1e-4) and (obs[1, s.start : s.stop] == 0).all()
     # tracking rows pay only in walk-home worlds; foot slip counts only under a command
@@ -168,7 +168,7 @@ def test_pushes_bias_friction_com_and_noise():
     rc = env.cfg.env.randomization
     bias = env.encoder_bias
     assert bias.abs().max() <= rc.encoder_bias and bias.std() > 0.25 * rc.encoder_bias
-    obs = env._observations(torch.ones(64, dtype=torch.bool))["actor"]
+    obs = env.observations.build(env._state(), torch.ones(64, dtype=torch.bool))["actor"]
     s = env.layout["joint_pos"]
     read = obs[:, s.stop - 29 : s.stop]  # newest frame
     true = env.sim.qpos[:, env._jq] - env.default_joint_pos
@@ -189,14 +189,14 @@ def test_pushes_bias_friction_com_and_noise():
     # observation noise, bounded by its knob
     noisy = DodgeEnv(cpu_config(64, "env.randomization.enabled=true", "env.randomization.encoder_bias=0"),
                      freeze_robot=True)
-    a = noisy._proprio_frame(noisy._state())
-    b = noisy._proprio_frame(noisy._state())
+    a = noisy.observations.frame(noisy._state())
+    b = noisy.observations.frame(noisy._state())
     assert ((a - b)[:, 9:38].abs().max() <= 2 * 0.01 + 1e-6) and ((a - b)[:, 9:38].abs().max() > 0.005)
     assert ((a - b)[:, 38:67].abs().max() <= 2 * 0.5 + 1e-6) and ((a - b)[:, 0:3].abs().max() > 0.05)
     # the benchmark's config turns all of it off
     clean = DodgeEnv(cpu_config(4, "env.randomization.enabled=false"), freeze_robot=True)
-    assert (clean.encoder_bias == 0).all() and torch.equal(clean._proprio_frame(clean._state()),
-                                                           clean._proprio_frame(clean._state()))
+    assert (clean.encoder_bias == 0).all() and torch.equal(clean.observations.frame(clean._state()),
+                                                           clean.observations.frame(clean._state()))
 
 
 def test_depth_offset_is_coherent_and_clutter_is_static():

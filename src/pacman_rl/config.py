@@ -190,7 +190,7 @@ class BarrierCfg:
 @dataclass
 class RewardCfg:
     """Reward weights (SPEC §7). Each task term is multiplied by its weight and by the control
-    step; the AMP style term is not (``train.amp_task_share`` mixes the two)."""
+    step; the AMP style term is not (``train.amp.task_share`` mixes the two)."""
 
     distance_to_core: float = 1.0
     link_cbf: float = 0.27
@@ -318,6 +318,9 @@ class EnvCfg:
     """Uniform noise on the joint angles at reset, ± rad."""
     reset_yaw: bool = True
     """Draw the initial heading uniformly (throws are relative to the heading)."""
+    motion_dir: str = ""
+    """Folder of .npz reference clips (reference-state init and the AMP prior); empty = the
+    project's motions/."""
     reference_init: float = 0.5
     """Share of resets that start from a random frame of the motion clips (pose, root height and
     velocities; heading drawn as above); the rest start from the default stand. The release
@@ -341,30 +344,13 @@ class EnvCfg:
 
 
 @dataclass
-class TrainCfg:
-    """PPO + AMP training (SPEC §8)."""
+class PPOCfg:
+    """PPO (rsl-rl-lib's, SPEC §8): the paper's learner."""
 
-    max_iterations: int = 20000
-    """PPO iterations (the paper's budget)."""
-    max_minutes: float = 0.0
-    """Wall-clock budget of one ``pacman-train`` invocation, counted from its start (env build and
-    kernel compilation included): stop and save after the iteration that crosses it (every process
-    stops at the same iteration); 0 = no limit, ``max_iterations`` alone decides."""
     num_steps_per_env: int = 24
-    """Control steps per world per iteration."""
-    save_interval: int = 100
-    """Write a checkpoint (and its export, and the compact ``resume.pt``) every this many iterations."""
-    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
-    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
-    activation: str = "elu"
-    init_noise_std: float = 1.0
-    """Initial action standard deviation of the Gaussian policy."""
-    min_action_std: float = 0.05
-    """Floor of the policy's action standard deviation (the release's)."""
-    random_episode_start: bool = True
-    """Start every world's first episode at a random fraction of its length, so that time-outs
-    (and the resets after them) do not come in step across worlds."""
+    """Control steps per world per iteration (the release's)."""
     learning_rate: float = 1e-3
+    """Adam step size, adapted to ``desired_kl`` (rsl-rl's adaptive schedule)."""
     num_learning_epochs: int = 5
     num_mini_batches: int = 4
     clip_param: float = 0.2
@@ -373,38 +359,194 @@ class TrainCfg:
     entropy_coef: float = 0.005
     desired_kl: float = 0.01
     max_grad_norm: float = 1.0
-    amp: bool = True
-    """Add the AMP style reward (needs motion clips). Not used when distilling."""
-    teacher: str = ""
-    """Distil instead of RL: a state-oracle teacher of the same barrier mode (``policies/<cell>``,
-    a run directory or an export folder) that the perception student imitates by DAgger
-    (``rl/distill.py``); empty: PPO (+ AMP) from scratch, the paper's protocol."""
-    teacher_mix_iterations: int = 100
-    """DAgger: the teacher's action is executed with a probability that decays linearly from 1
-    to 0 over this many iterations; the student acts alone from then on."""
-    distill_epochs: int = 2
-    """DAgger: passes over each rollout (one gradient step per stored control step)."""
-    distill_learning_rate: float = 1e-3
-    """DAgger: Adam step size of the student."""
-    motion_dir: str = ""
-    """Folder of .npz reference clips; empty = the project's motions/."""
-    amp_task_share: float = 0.5
+    init_noise_std: float = 1.0
+    """Initial action standard deviation of the Gaussian policy."""
+    min_action_std: float = 0.05
+    """Floor of the policy's action standard deviation (the release's)."""
+
+
+@dataclass
+class SACCfg:
+    """Soft actor-critic (rsl-rl-lib 6.1's ``SAC``, FlashSAC-style; SPEC §12). Each default says
+    where it comes from: "library" is rsl-rl-lib 6.1's own default, "FastSAC" the published G1
+    setting of arXiv 2512.01996."""
+
+    num_steps_per_env: int = 4
+    """Control steps per world between two updates (ours: a SAC iteration; the policy acts with
+    weights at most this many steps old, and logging runs once per iteration)."""
+    updates_per_step: int = 8
+    """Gradient steps per collected control step (FastSAC: 8 critic updates per env step); an
+    iteration runs ``updates_per_step · num_steps_per_env`` of them (the library's ``num_updates``)."""
+    batch_size: int = 4096
+    """Transitions per gradient step (library 2048, FastSAC 8192; ours between them: with 8192
+    worlds every collected transition is replayed about 4 times)."""
+    replay_per_world: int = 256
+    """Replay capacity per world, in transitions (FastSAC keeps 1024 per world at 4096 worlds;
+    ours fits 8192 camera worlds with their AMP features in 27 GB of an H100; the memory is
+    printed at start)."""
+    num_return_steps: int = 3
+    """n of the n-step returns (library): carries a hit's lost future back to the reaction."""
+    gamma: float = 0.98
+    """Discount per control step (library; a 1 s horizon at 50 Hz, about one throw's flight and
+    recovery)."""
+    tau: float = 0.01
+    """Target-critic interpolation per update (library)."""
+    actor_update_interval: int = 2
+    """Update the actor and temperature every this many critic updates (library)."""
+    num_warmup_transitions: int = 100_000
+    """Uniformly random actions until the replay holds this many transitions (library; 13
+    control steps at 8192 worlds)."""
+    actor_learning_rate: float = 3e-4
+    """Actor step size (library)."""
+    critic_learning_rate: float = 3e-4
+    """Critic step size (library)."""
+    alpha_learning_rate: float = 3e-4
+    """Temperature step size (library)."""
+    max_grad_norm: float = 0.0
+    """Gradient-norm clip of actor and critics; 0: none (library)."""
+    weight_decay: float = 0.0
+    """Adam weight decay of actor and critics (library)."""
+    num_critics: int = 2
+    """Critic ensemble size; targets use the lowest (library)."""
+    init_alpha: float = 0.01
+    """Initial entropy temperature (library)."""
+    target_entropy_std: float = 0.15
+    """Target entropy as that of a Gaussian with this std per action, before squashing (library)."""
+    critic_loss: Literal["categorical", "mse"] = "categorical"
+    """Categorical (distributional) critics, or scalar ones with an MSE loss (library: categorical)."""
+    num_bins: int = 101
+    """Bins of the categorical critics (library)."""
+    value_range: tuple[float, float] = (-5.0, 5.0)
+    """Support of the categorical critics, in normalised return (library)."""
+    reward_normalization: bool = True
+    """Scale rewards by the running std of the discounted return (library)."""
+    max_return: float = 5.0
+    """Reward normalisation keeps the largest seen |return| within this (library)."""
+    exploration: Literal["held", "gaussian"] = "held"
+    """Exploration noise: "held" repeats each draw for a random number of steps (temporally
+    correlated, library), "gaussian" draws it every step."""
+    noise_repeat_exponent: float = 2.0
+    """Held noise: P(k steps) ∝ k^-exponent (library)."""
+    max_noise_repeat_steps: int = 16
+    """Held noise: at most this many steps per draw (library)."""
+    action_bound: float = 1.0
+    """The squashed actions span ± this times each joint's reach (the distance from the default
+    pose to its farther limit, over the action scale), as FastSAC bounds its G1 actions."""
+    network: Literal["mlp", "residual"] = "mlp"
+    """Actor and critic networks: ``train.actor_hidden_dims`` / ``critic_hidden_dims`` MLPs with
+    observation normalisation, or the library's batch-normalised residual network (FlashSAC)
+    of width ``residual_width``."""
+    residual_width: int = 256
+    """Width of the residual networks (library)."""
+    mixed_precision: bool = False
+    """bf16 autocast of the updates on CUDA (library: off)."""
+    cuda_graph: bool = True
+    """Capture acting, storing and each iteration's updates as CUDA graphs (CUDA only; ignored on
+    the CPU). The library's default is off; on a GPU the updates are launch-bound without it."""
+    symmetry: bool = False
+    """Augment every sampled batch with its left-right mirror image (``rl/symmetry.py``)."""
+
+
+@dataclass
+class AMPCfg:
+    """The adversarial motion prior (SPEC §5, §7, §8), for either learner."""
+
+    enabled: bool = True
+    """Add the AMP style reward (needs motion clips). Not used when distilling. ``train.amp=false``
+    is short for ``train.amp.enabled=false``."""
+    task_share: float = 0.5
     """Per-step reward = share · r_task + (1 − share) · amp_style · style (the release: 0.5 ·
     r_task + 0.5 · (0.5 · style)); the style term is not multiplied by dt, so it is most of the
     return and pulls the policy toward the clips' repertoire."""
-    amp_learning_rate: float = 1e-4
-    amp_hidden_dims: tuple[int, ...] = (1024, 512, 256)
+    learning_rate: float = 1e-4
+    """Adam step size of the discriminator."""
+    hidden_dims: tuple[int, ...] = (1024, 512, 256)
     """Discriminator trunk (the release's)."""
-    amp_weight_decay: tuple[float, float] = (1e-3, 1e-2)
+    weight_decay: tuple[float, float] = (1e-3, 1e-2)
     """Discriminator weight decay of the trunk and of the output layer (the release's)."""
-    amp_grad_penalty: float = 10.0
-    amp_replay_size: int = 200000
-    """Policy (s, s') pairs kept for the discriminator."""
-    amp_pairs_per_env: int = 6
+    grad_penalty: float = 10.0
+    """Gradient penalty on expert samples."""
+    replay_size: int = 200000
+    """PPO: policy (s, s') pairs kept for the discriminator (SAC samples them from its replay)."""
+    pairs_per_env: int = 6
     """Policy pairs (and as many expert pairs) the discriminator trains on per iteration, per
     world: 49 152 at 8192 worlds, the release's ~49 k."""
-    amp_num_batches: int = 4
-    """Discriminator steps per PPO update (the pairs split into this many batches)."""
+    num_batches: int = 4
+    """Discriminator steps per iteration (the pairs split into this many batches)."""
+
+
+@dataclass
+class DistillCfg:
+    """DAgger distillation of a state-oracle teacher into a perception student (``rl/distill.py``)."""
+
+    teacher: str = ""
+    """Distil instead of RL: a state-oracle teacher of the same barrier mode (``policies/<cell>``,
+    a run directory or an export folder) that the perception student imitates by DAgger;
+    empty: RL from scratch (``train.algorithm``), the paper's protocol."""
+    num_steps_per_env: int = 24
+    """Control steps per world per iteration."""
+    mix_iterations: int = 100
+    """The teacher's action is executed with a probability that decays linearly from 1 to 0 over
+    this many iterations; the student acts alone from then on."""
+    epochs: int = 2
+    """Passes over each rollout (one gradient step per stored control step)."""
+    learning_rate: float = 1e-3
+    """Adam step size of the student."""
+    max_grad_norm: float = 1.0
+
+
+@dataclass
+class TrainCfg:
+    """Training: the learner and what every learner shares (budget, checkpoints, networks)."""
+
+    algorithm: Literal["ppo", "sac"] = "ppo"
+    """The RL learner: PPO (on-policy, the paper's) or SAC (off-policy, more learning per
+    sample and per GPU-minute). Ignored when ``distill.teacher`` is set."""
+    max_iterations: int = 20000
+    """Iterations (the paper's PPO budget)."""
+    max_minutes: float = 0.0
+    """Wall-clock budget of one ``pacman-train`` invocation, counted from its start (env build and
+    kernel compilation included): stop and save after the iteration that crosses it (every process
+    stops at the same iteration); 0 = no limit, ``max_iterations`` alone decides."""
+    save_interval: int = 100
+    """Write a checkpoint (and its export, and the compact ``resume.pt``) every this many iterations."""
+    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    activation: str = "elu"
+    random_episode_start: bool = True
+    """Start every world's first episode at a random fraction of its length, so that time-outs
+    (and the resets after them) do not come in step across worlds."""
+    ppo: PPOCfg = field(default_factory=PPOCfg)
+    sac: SACCfg = field(default_factory=SACCfg)
+    amp: AMPCfg = field(default_factory=AMPCfg)
+    distill: DistillCfg = field(default_factory=DistillCfg)
+
+    @property
+    def learner(self) -> str:
+        """The learner that runs: "dagger" when a teacher is set, else ``algorithm``."""
+        return "dagger" if self.distill.teacher else self.algorithm
+
+    @property
+    def num_steps_per_env(self) -> int:
+        """Control steps per world per iteration of the learner that runs."""
+        return {"ppo": self.ppo, "sac": self.sac, "dagger": self.distill}[self.learner].num_steps_per_env
+
+
+MOVED_KEYS = {
+    **{f"train.{k}": f"train.ppo.{k}" for k in ("learning_rate", "num_learning_epochs", "num_mini_batches",
+                                                 "clip_param", "gamma", "lam", "entropy_coef", "desired_kl",
+                                                 "max_grad_norm", "init_noise_std", "min_action_std")},
+    "train.num_steps_per_env": "train.ppo.num_steps_per_env (or train.sac. / train.distill.)",
+    "train.motion_dir": "env.motion_dir",
+    "train.teacher": "train.distill.teacher",
+    "train.teacher_mix_iterations": "train.distill.mix_iterations",
+    "train.distill_epochs": "train.distill.epochs",
+    "train.distill_learning_rate": "train.distill.learning_rate",
+    **{f"train.amp_{k}": f"train.amp.{k}" for k in ("task_share", "learning_rate", "hidden_dims", "weight_decay",
+                                                     "grad_penalty", "replay_size", "pairs_per_env", "num_batches")},
+}
+"""Keys of the flat ``train`` section before the learners got their own sections (rsl-rl 6.1):
+an old key stops with one line naming its new place."""
 
 
 @dataclass
@@ -539,9 +681,13 @@ def _build(cls: type, data: dict, prefix: str, source: str):
     for key, value in data.items():
         dotted = f"{prefix}{key}"
         if key not in names:
+            if dotted in MOVED_KEYS:
+                raise ConfigError(f"{source}: '{dotted}' has moved to {MOVED_KEYS[dotted]}")
             raise ConfigError(f"{source}: unknown key '{dotted}' (valid: {', '.join(sorted(names))})")
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
+            if isinstance(value, bool) and "enabled" in {f.name for f in dataclasses.fields(tp)}:
+                value = {"enabled": value}  # `section: false` is short for `section.enabled: false`
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}: {dotted}: expected a mapping of {tp.__name__} fields")
             kwargs[key] = _build(tp, value, f"{dotted}.", source)
@@ -580,14 +726,27 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.camera.clutter_size", env.camera.clutter_size[0] >= 1, "must be a pair of sizes ≥ 1"),
         ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
         ("env.reference_init", 0 <= env.reference_init <= 1, unit),
-        ("train.max_iterations", t.max_iterations >= 0, "must be ≥ 0"),
-        ("train.num_steps_per_env", t.num_steps_per_env >= 1, at_least_1),
+        ("train.max_iterations", t.max_iterations >= 1, at_least_1),
+        ("train.ppo.num_steps_per_env", t.ppo.num_steps_per_env >= 1, at_least_1),
+        ("train.sac.num_steps_per_env", t.sac.num_steps_per_env >= 1, at_least_1),
+        ("train.distill.num_steps_per_env", t.distill.num_steps_per_env >= 1, at_least_1),
         ("train.save_interval", t.save_interval >= 1, at_least_1),
         ("train.max_minutes", t.max_minutes >= 0, "must be ≥ 0 (0: no limit)"),
-        ("train.amp_task_share", 0 <= t.amp_task_share <= 1, unit),
-        ("train.amp_pairs_per_env", t.amp_pairs_per_env >= 1, at_least_1),
-        ("train.amp_num_batches", t.amp_num_batches >= 1, at_least_1),
-        ("train.min_action_std", t.min_action_std > 0, positive),
+        ("train.amp.task_share", 0 <= t.amp.task_share <= 1, unit),
+        ("train.amp.pairs_per_env", t.amp.pairs_per_env >= 1, at_least_1),
+        ("train.amp.num_batches", t.amp.num_batches >= 1, at_least_1),
+        ("train.ppo.min_action_std", t.ppo.min_action_std > 0, positive),
+        ("train.sac.updates_per_step", t.sac.updates_per_step >= 1, at_least_1),
+        ("train.sac.batch_size", t.sac.batch_size >= 1, at_least_1),
+        ("train.sac.num_return_steps", t.sac.num_return_steps >= 1, at_least_1),
+        ("train.sac.replay_per_world", t.sac.replay_per_world >= t.sac.num_return_steps,
+         "must be ≥ train.sac.num_return_steps"),
+        ("train.sac.gamma", 0 < t.sac.gamma <= 1, "must be in (0, 1]"),
+        ("train.sac.tau", 0 < t.sac.tau <= 1, "must be in (0, 1]"),
+        ("train.sac.num_critics", t.sac.num_critics >= 2, "must be ≥ 2 (the target takes the lowest)"),
+        ("train.sac.num_bins", t.sac.num_bins >= 2, "must be ≥ 2"),
+        ("train.sac.value_range", t.sac.value_range[0] < t.sac.value_range[1], "must be [low, high] with low < high"),
+        ("train.sac.action_bound", t.sac.action_bound > 0, positive),
     ]
     for key, ok, rule in checks:
         if not ok:

@@ -5,10 +5,9 @@ one control step"): actions → position targets → physics → throws → term
 masked auto-reset → observations. Shapes are (N, …) throughout and nothing in ``step()`` reads a
 tensor back to the host, so on CUDA a step is a graph launch plus fused torch work.
 
-Observation groups (TensorDict keys):
-- ``actor``: 4-frame proprioceptive history, term-major (SPEC §5), then the perception part
-  (state oracle: ball position and velocity relative to the pelvis in the heading frame);
-- ``critic``: the actor inputs plus privileged terms (``critic_layout`` lists them).
+The observation groups (``actor``, ``privileged``, ``amp``, ``teacher``) are built by
+``envs.observations``; with ``final_obs`` the step also returns the terminal observation of the
+worlds it resets (``extras["final_obs"]``, for off-policy bootstrapping of time-outs).
 """
 
 from __future__ import annotations
@@ -26,11 +25,11 @@ from pacman_rl.envs import rewards as R
 from pacman_rl.envs.rewards import fall_state
 from pacman_rl.envs import barriers as B
 from pacman_rl.envs.launcher import Launcher, launch_state
-from pacman_rl.contract import PROPRIO_TERMS, actor_layout, proprio_terms
+from pacman_rl.contract import actor_layout
+from pacman_rl.envs.observations import Observations
 from pacman_rl.envs.perception import Perception
 from pacman_rl.robot import g1
-from pacman_rl.rotations import (matrix_to_6d, projected_gravity, quat_mul, quat_to_matrix, rotate_inverse,
-                                 rotate_yaw_inverse, velocity_at, yaw_of, yaw_quat)
+from pacman_rl.rotations import projected_gravity, quat_mul, quat_to_matrix, rotate_inverse, velocity_at, yaw_of, yaw_quat
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import build_model
 from pacman_rl.switch import goto_command
@@ -47,7 +46,7 @@ def _clone_tree(tree):
     """Copies of the tensors of a nested dict (the captured step's outputs are overwritten in place)."""
     if isinstance(tree, dict):
         return {k: _clone_tree(v) for k, v in tree.items()}
-    return tree.clone() if isinstance(tree, torch.Tensor) else tree
+    return tree.clone() if isinstance(tree, (torch.Tensor, TensorDict)) else tree
 
 
 class DodgeEnv(VecEnv):
@@ -67,7 +66,7 @@ class DodgeEnv(VecEnv):
     """
 
     def __init__(self, cfg: Config, freeze_robot: bool = False, cuda_graph: bool | None = None,
-                 amp_features: bool = False):
+                 amp_features: bool = False, final_obs: bool = False):
         env = cfg.env
         self.cfg = cfg
         self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
@@ -94,7 +93,6 @@ class DodgeEnv(VecEnv):
         f32 = dict(device=dev, dtype=torch.float32)
         self._jq = torch.as_tensor(ix.joint_qpos, device=dev)
         self._jv = torch.as_tensor(ix.joint_qvel, device=dev)
-        self._links = torch.as_tensor(ix.robot_bodies[1:], device=dev)  # robot bodies but the pelvis
         self._feet = torch.as_tensor(ix.foot_bodies, device=dev)
         self.default_joint_pos = torch.tensor(g1.DEFAULT_JOINT_POS, **f32)
         self.action_scale = torch.tensor(g1.ACTION_SCALE, **f32)
@@ -133,7 +131,7 @@ class DodgeEnv(VecEnv):
         if env.reference_init > 0:
             from pacman_rl.motions.features import load_motion_library
 
-            self.motions = load_motion_library(cfg.train.motion_dir or None, dev)
+            self.motions = load_motion_library(env.motion_dir or None, dev)
 
         rc = env.randomization
         self.randomize = rc.enabled
@@ -151,14 +149,6 @@ class DodgeEnv(VecEnv):
         """(N,) the latest throw's trial is still open (no hit, no fall, inside ``TRIAL_STEPS``)."""
         self.trial_steps = torch.zeros(n, dtype=torch.long, device=dev)
         self._ball_vel_prev = torch.zeros(n, 3, **f32)
-        self._proprio_terms = proprio_terms(env.perception)
-        nframe = sum(d for _, d in self._proprio_terms)
-        self._history = torch.zeros(n, env.history, nframe, **f32)
-        self._history_perm = self._term_major_permutation(self._proprio_terms, env.history).to(dev)
-        self.teacher_obs = bool(cfg.train.teacher)
-        """Add the ``teacher`` observation group: the state oracle's actor observation (390 values)."""
-        self._teacher_frame = sum(d for _, d in PROPRIO_TERMS)  # the gimbal angle comes last: leave it out
-        self._teacher_perm = self._term_major_permutation(PROPRIO_TERMS, env.history).to(dev)
         self._reward_terms = {name: row for name, row in self._reward_table().items() if row[0] != 0}
         self.episode_sums = {name: torch.zeros(n, **f32) for name in self._reward_terms}
 
@@ -170,32 +160,17 @@ class DodgeEnv(VecEnv):
         """(N,) a throw's flight ended without a hit during the last step."""
         self.amp = amp_features
         """Add the ``amp`` observation group (features of s) and ``extras["amp_next"]`` (of s′)."""
-        if amp_features:
-            bodies = list(ix.robot_bodies)
-            names = [self.sim.mj_model.body(b).name for b in bodies]
-            self._amp_key_ids = torch.tensor([names.index(b) for b in g1.AMP_KEY_BODIES], device=dev)
-            self._amp_anchor = names.index(g1.TORSO_BODY)
-            self._robot_bodies = torch.as_tensor(ix.robot_bodies, device=dev)
-            self.amp_obs_dim = self._amp_observation().shape[-1]
+        self.final_obs = final_obs
+        """Return ``extras["final_obs"]``: the observation of the state a step ended in, before
+        the auto-reset (the worlds it did not reset: the same as the returned observation)."""
+        self.observations = Observations(self, amp_features, teacher=bool(cfg.train.distill.teacher))
+        self.amp_obs_dim = self.observations.amp_dim if amp_features else None
         self.use_cuda_graph = (cfg.sim.cuda_graph if cuda_graph is None else cuda_graph) and self.sim.device == "cuda"
         self._graph = None
         self._graph_out = None
         self._eager_steps = 0
         self._actions_in = torch.zeros(n, self.num_actions, **f32)
         self.reset_all()
-
-    # ------------------------------------------------------------------ layout
-
-    @staticmethod
-    def _term_major_permutation(terms, history: int) -> torch.Tensor:
-        """Index map from the (frames × frame size) history, frame-major, to term-major order."""
-        nframe = sum(d for _, d in terms)
-        perm, offset = [], 0
-        for _, dim in terms:
-            for f in range(history):
-                perm.extend(f * nframe + offset + k for k in range(dim))
-            offset += dim
-        return torch.tensor(perm)
 
     @property
     def num_actor_obs(self) -> int:
@@ -218,7 +193,7 @@ class DodgeEnv(VecEnv):
             ball_pos_w=ball_pos, ball_vel_w=ball_vel,
         )
 
-    def _body_lin_vel_w(self, bodies: torch.Tensor) -> torch.Tensor:
+    def body_lin_vel_w(self, bodies: torch.Tensor) -> torch.Tensor:
         """World linear velocity of body origins (N, B, 3) from com-based ``cvel``."""
         com = self.sim.subtree_com[:, self.sim.index.root_body].unsqueeze(1)
         return velocity_at(self.sim.cvel[:, bodies], self.sim.xpos[:, bodies], com)  # (N, B, 3)
@@ -270,7 +245,7 @@ class DodgeEnv(VecEnv):
         self.sim.forward()
         self._update_commands(everyone)
         self.perception.update(everyone, self.launcher.in_flight)
-        self._obs = self._observations(everyone)
+        self._obs = self.observations.build(self._state(), everyone)
         return self.get_observations()
 
     def launch(self, mask: torch.Tensor, throws) -> None:
@@ -336,7 +311,7 @@ class DodgeEnv(VecEnv):
         terminated = ((hit & self.terminate_on_hit) | fall) & ~nan
         time_out = (self.episode_length_buf >= self.max_episode_length) | nan
 
-        reward = self._rewards(st, live, fall)
+        reward = torch.where(nan, 0.0, self._rewards(st, live, fall))  # a NaN world: reset, no reward
         self.last_hit.copy_(hit)
         self.last_fall.copy_(fall & ~nan)
         self.last_flight_end.copy_(self.launcher.ended)
@@ -347,12 +322,25 @@ class DodgeEnv(VecEnv):
         self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done, curve)}
         if self.amp:
-            extras["amp_next"] = self._amp_observation()  # s′ before auto-reset
-        self._reset(done)
-        sim.forward()
-        self._update_commands(done)
-        self.perception.update(done, self.launcher.in_flight)
-        self._obs = self._observations(done)
+            extras["amp_next"] = self.observations.amp_features()  # s′ before auto-reset
+        if self.final_obs:  # the terminal observation first, then the reset worlds' first
+            nobody = torch.zeros_like(done)
+            self._update_commands(nobody)
+            self.perception.update(nobody, self.launcher.in_flight)
+            final = self.observations.build(self._state(), nobody)
+            self._reset(done)
+            sim.forward()
+            self._update_commands(done, tick=False)
+            self.perception.update(done, self.launcher.in_flight, advance=False)
+            self._obs = self.observations.build(self._state(), done, advance=False)
+            extras["final_obs"] = final.apply(lambda f, o: torch.where(nan.view(-1, *[1] * (f.dim() - 1)), o, f),
+                                              self._obs)  # a NaN world bootstraps from its reset
+        else:
+            self._reset(done)
+            sim.forward()
+            self._update_commands(done)
+            self.perception.update(done, self.launcher.in_flight)
+            self._obs = self.observations.build(self._state(), done)
         return self._obs, reward, done, extras
 
     # ------------------------------------------------------------------ pieces of the step
@@ -381,10 +369,11 @@ class DodgeEnv(VecEnv):
         lo, hi = rng
         return lo + (hi - lo) * torch.rand(self.num_envs, *shape, generator=self.gen, device=self.device)
 
-    def _update_commands(self, reset: torch.Tensor) -> None:
+    def _update_commands(self, reset: torch.Tensor, tick: bool = True) -> None:
         """Walk-home worlds: the P-controller twist toward home and the home heading (``env.home``);
         zero elsewhere. With no walk-home worlds the commands are left as set (the deployment
-        regime's go-to controller writes them)."""
+        regime's go-to controller writes them). ``tick``: a control step has passed since the last
+        call (command timers run; the P-controller has none)."""
         hc = self.cfg.env.home
         if hc.fraction <= 0:
             return
@@ -551,7 +540,7 @@ class DodgeEnv(VecEnv):
                 s["joint_pos"], self._soft_lo, self._soft_hi)),
             "action_rate": (w.action_rate, lambda s: R.action_rate(self.actions, self.last_actions)),
             "foot_slip": (w.foot_slip, lambda s: (self.commands.norm(dim=-1) > rc.foot_slip_command) * R.foot_slip(
-                self.sim.foot_contact.bool(), self._body_lin_vel_w(self._feet)[..., :2])),
+                self.sim.foot_contact.bool(), self.body_lin_vel_w(self._feet)[..., :2])),
             "self_collision": (w.self_collision, lambda s: R.self_collision(self.sim.self_contacts)),
         }
         if env.home.fraction > 0:  # the walk-home worlds track their command
@@ -596,69 +585,3 @@ class DodgeEnv(VecEnv):
             log["barrier/min_clearance"] = torch.where(self.launcher.in_flight, self.joint_cbf.h_min,
                                                        torch.zeros_like(self.joint_cbf.h_min)).min()
         return log
-
-    # ------------------------------------------------------------------ observations
-
-    def _proprio_frame(self, st: dict) -> torch.Tensor:
-        """(N, 96 [+1]) one proprioceptive frame as the robot reads it: encoder bias and
-        observation noise added under randomisation."""
-        terms = [st["base_ang_vel_b"], projected_gravity(st["quat"]), self.commands,
-                 st["joint_pos"] - self.default_joint_pos + self.encoder_bias, st["joint_vel"], self.actions]
-        if self.randomize:
-            rc = self.cfg.env.randomization
-            for k, scale in ((0, rc.noise_ang_vel), (1, rc.noise_gravity), (3, rc.noise_joint_pos),
-                             (4, rc.noise_joint_vel)):
-                noise = 2 * torch.rand(terms[k].shape, generator=self.gen, device=self.device) - 1
-                terms[k] = terms[k] + scale * noise
-        if self.perception.mode == "gimbal":
-            terms.append(self.perception.gimbal_angle())
-        return torch.cat(terms, dim=-1)
-
-    def _observations(self, reset: torch.Tensor) -> TensorDict:
-        st = self._state()
-        frame = self._proprio_frame(st)  # (N, 96)
-        rolled = torch.cat([self._history[:, 1:], frame.unsqueeze(1)], dim=1)
-        filled = frame.unsqueeze(1).expand_as(self._history)
-        self._history.copy_(torch.where(reset.view(-1, 1, 1), filled, rolled))
-        proprio = self._history.reshape(self.num_envs, -1)[:, self._history_perm]
-        ball_rel_w = st["ball_pos_w"] - st["pelvis_pos_w"]
-        ball_pos_h = rotate_yaw_inverse(ball_rel_w, st["yaw"])
-        ball_vel_h = rotate_yaw_inverse(st["ball_vel_w"] - st["base_lin_vel_w"], st["yaw"])
-        actor = torch.cat([proprio, self.perception.observation(ball_pos_h, ball_vel_h)], dim=-1)
-        critic = torch.cat([actor, self._privileged(st, ball_pos_h, ball_vel_h)], dim=-1)
-        groups = {"actor": actor, "critic": critic}
-        if self.amp:
-            groups["amp"] = self._amp_observation()
-        if self.teacher_obs:  # what a state-oracle teacher sees of the same worlds (distillation)
-            state_proprio = self._history[..., : self._teacher_frame].reshape(self.num_envs, -1)[:, self._teacher_perm]
-            groups["teacher"] = torch.cat([state_proprio, ball_pos_h, ball_vel_h], dim=-1)
-        return TensorDict(groups, batch_size=[self.num_envs], device=self.device)
-
-    def _amp_observation(self) -> torch.Tensor:
-        """(N, F) AMP body features of the current state (SPEC §5), as the motion clips compute them."""
-        from pacman_rl.motions.features import amp_features
-
-        b = self._robot_bodies
-        return amp_features(self.sim.xpos[:, b], self.sim.xquat[:, b], self._body_lin_vel_w(b),
-                            self.sim.cvel[:, b, :3], self._amp_key_ids, self._amp_anchor)
-
-    def _privileged(self, st, ball_pos_h, ball_vel_h) -> torch.Tensor:
-        """Ground truth for the critic: ball, base velocity, and every link in the pelvis frame."""
-        quat = st["quat"]
-        rot = quat_to_matrix(quat)  # (N, 3, 3)
-        rot_t = rot.transpose(-1, -2).unsqueeze(1)
-        links = self._links
-        rel = self.sim.xpos[:, links] - st["pelvis_pos_w"].unsqueeze(1)
-        link_pos_b = (rot_t @ rel.unsqueeze(-1)).squeeze(-1)  # (N, L, 3)
-        link_rot_b = matrix_to_6d(rot_t @ quat_to_matrix(self.sim.xquat[:, links]))  # (N, L, 6)
-        lin = self._body_lin_vel_w(links) - st["base_lin_vel_w"].unsqueeze(1)
-        link_lin_b = (rot_t @ lin.unsqueeze(-1)).squeeze(-1)
-        link_ang_b = (rot_t @ self.sim.cvel[:, links, :3].unsqueeze(-1)).squeeze(-1)
-        n = self.num_envs
-        return torch.cat([
-            ball_pos_h, ball_vel_h, self.sim.ball_radius.unsqueeze(-1),
-            self.perception.visible.float().unsqueeze(-1),
-            rotate_inverse(quat, st["base_lin_vel_w"]),
-            link_pos_b.reshape(n, -1), link_rot_b.reshape(n, -1),
-            link_lin_b.reshape(n, -1), link_ang_b.reshape(n, -1),
-        ], dim=-1)

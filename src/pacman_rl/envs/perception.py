@@ -106,10 +106,12 @@ class FrameStack:
         self.buffer = torch.ones(num_worlds, self.length, frame_size, device=device)  # (N, L, 144)
         self.head = torch.zeros(1, dtype=torch.long, device=device)
 
-    def push(self, frame: torch.Tensor, reset: torch.Tensor) -> None:
-        """Append ``frame`` (N, 144); worlds in ``reset`` get every slot filled with it."""
-        self.head.copy_((self.head + 1) % self.length)
-        self.buffer.index_copy_(1, self.head, frame.unsqueeze(1))
+    def push(self, frame: torch.Tensor, reset: torch.Tensor, advance: bool = True) -> None:
+        """Append ``frame`` (N, 144); worlds in ``reset`` get every slot filled with it.
+        ``advance=False`` only refills the ``reset`` worlds."""
+        if advance:
+            self.head.copy_((self.head + 1) % self.length)
+            self.buffer.index_copy_(1, self.head, frame.unsqueeze(1))
         self.buffer.copy_(torch.where(reset.view(-1, 1, 1), frame.unsqueeze(1).expand_as(self.buffer), self.buffer))
 
     def stacked(self) -> torch.Tensor:
@@ -202,15 +204,18 @@ class Perception:
         ctrl[:, self._gimbal_ctrl] = gimbal_target(sim.xpos[:, self._torso], sim.xquat[:, self._torso],
                                                    ball_pos_w, active, self.sim_cfg, self._mount_t)
 
-    def update(self, reset: torch.Tensor, in_flight: torch.Tensor) -> None:
+    def update(self, reset: torch.Tensor, in_flight: torch.Tensor, advance: bool = True) -> None:
         """After the step's state is final: render, corrupt (training), normalise, push the frame.
-        Worlds in ``reset`` start a new episode: new clutter, every stacked frame this one."""
+        Worlds in ``reset`` start a new episode: new clutter, every stacked frame this one.
+        ``advance=False``: a second pass in the same control step, after an auto-reset, that
+        only refreshes the ``reset`` worlds."""
         if not self.uses_camera:
             self.visible.copy_(in_flight)
             return
         clean = self.camera.render()
-        self.frame_m.copy_(clean)
-        self.visible.copy_((clean < self.cfg.far).flatten(1).any(-1))
+        fresh = reset.view(-1, 1, 1) | advance
+        self.frame_m.copy_(torch.where(fresh, clean, self.frame_m))
+        self.visible.copy_(torch.where(fresh.view(-1), (clean < self.cfg.far).flatten(1).any(-1), self.visible))
         seen = clean
         if self.randomize:
             if self.cfg.clutter_fraction > 0:
@@ -218,7 +223,7 @@ class Perception:
                 self.clutter.copy_(torch.where(reset.view(-1, 1, 1), fresh, self.clutter))
             seen = torch.minimum(randomize_depth(clean, self.cfg.far, self.cfg, self.gen), self.clutter)
         frame = normalize_depth(seen, self.cfg.near, self.cfg.far).reshape(clean.shape[0], -1)
-        self.stack.push(frame, reset)
+        self.stack.push(frame, reset, advance)
 
     def observation(self, ball_pos_h: torch.Tensor, ball_vel_h: torch.Tensor) -> torch.Tensor:
         """(N, dim): the oracle's ball state in the heading frame, or the stacked depth frames."""

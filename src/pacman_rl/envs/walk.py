@@ -49,12 +49,14 @@ class WalkEnv(DodgeEnv):
         self.commands.copy_(torch.where(mask.unsqueeze(-1), cmd, self.commands))
         self._command_timer.copy_(torch.where(mask, t0 + (t1 - t0) * u[:, 4], self._command_timer))
 
-    def _update_commands(self, reset: torch.Tensor) -> None:
-        """A new command where the episode restarts or the current one has run its time."""
+    def _update_commands(self, reset: torch.Tensor, tick: bool = True) -> None:
+        """A new command where the episode restarts or the current one has run its time
+        (``tick``: a control step has passed since the last call)."""
         if self._command_timer is None:  # first call, from __init__ (eager): allocate once
             w = self.cfg.env.walk
             self._command_timer = torch.zeros(self.num_envs, device=self.device)
             self._command_range = torch.tensor([[w.lin_vel_x[0], w.lin_vel_y[0], w.ang_vel_z[0]],
                                                 [w.lin_vel_x[1], w.lin_vel_y[1], w.ang_vel_z[1]]], device=self.device)
-        self._command_timer -= self.dt
+        if tick:
+            self._command_timer -= self.dt
         self._draw_commands(reset | (self._command_timer <= 0.0))
