@@ -74,8 +74,8 @@ done
 while pgrep -P $$ -f "pacman_rl train" >/dev/null; do sleep 30; pack; done
 for n in "${names[@]}"; do
   wait "${pid[$n]}"; rc=$?
-  it=$(grep -o '"iteration": [0-9]*' "$runs/$n/export/policy.json" 2>/dev/null | grep -o '[0-9]*$' || echo -1)
-  echo "trained $n: rc=$rc iterations=$(( it + 1 )) after $(( $(date +%s) - started )) s"
+  its=$(grep -o '"iterations": [0-9]*' "$runs/$n/export/policy.json" 2>/dev/null | grep -o '[0-9]*$' || echo 0)
+  echo "trained $n: rc=$rc iterations=$its after $(( $(date +%s) - started )) s"
   [[ $rc == 0 ]] || tail -3 "$runs/$n/train.log" | sed "s/^/  $n: /"
 done
 pack

@@ -10,7 +10,7 @@ from conftest import cpu_config
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.motions.clip import MotionClip
 from pacman_rl.motions.features import MotionLibrary, clip_transitions
-from pacman_rl.rl.amp import AMPDiscriminator, ReplayBuffer
+from pacman_rl.rl.amp import AMPDiscriminator, PairBuffer
 from pacman_rl.robot import g1
 from pacman_rl.sim.scene import SceneIndex, build_model
 
@@ -53,7 +53,7 @@ def test_discriminator_separates_clips_from_random_motion():
 
 
 def test_replay_buffer_keeps_the_latest_pairs():
-    buf = ReplayBuffer(5, 2, "cpu")
+    buf = PairBuffer(5, 2, "cpu")
     buf.insert(torch.arange(8.0).reshape(4, 2))
     buf.insert(torch.arange(8.0, 12.0).reshape(2, 2))
     assert buf.size == 5 and sorted(buf.data[:, 0].tolist()) == [2.0, 4.0, 6.0, 8.0, 10.0]

@@ -24,7 +24,7 @@ from pacman_rl.robot import g1
 from pacman_rl.rl.train import train
 from pacman_rl.switch import DODGE, WALK, ModeSwitch
 
-TINY = ["device=cpu", "env.num_envs=2", "train.num_steps_per_env=2", "train.max_iterations=1", "train.amp=false"]
+TINY = ["device=cpu", "env.num_envs=2", "train.ppo.num_steps_per_env=2", "train.max_iterations=1", "train.amp=false"]
 
 
 @pytest.fixture(scope="module")

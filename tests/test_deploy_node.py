@@ -35,7 +35,7 @@ def policy_meta(perception: str = "fixed_camera", supersample: int = 4) -> dict:
     cfg = load_config("base.yaml", ["device=cpu", f"env.perception={perception}",
                                     f"env.camera.supersample={supersample}"])
     layout = actor_layout(cfg.env.history, perception, cfg.env.camera.frame_offsets)
-    return policy_metadata(cfg, layout, max(s.stop for s in layout.values()), iteration=0)
+    return policy_metadata(cfg, layout, max(s.stop for s in layout.values()), iterations=0)
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import ConfigError, load_config
 from pacman_rl.rl.train import CPU_WORLDS, train
 
-TINY = ["train.num_steps_per_env=2", "train.max_iterations=1", "train.actor_hidden_dims=[16]",
+TINY = ["train.ppo.num_steps_per_env=2", "train.max_iterations=1", "train.actor_hidden_dims=[16]",
         "train.critic_hidden_dims=[16]", "train.amp=false"]
 TRAIN = [shutil.which("pacman-train") or "pacman-train"]
 QUIET_ENV = dict(os.environ, OMP_NUM_THREADS="1")
@@ -27,21 +27,42 @@ QUIET_ENV = dict(os.environ, OMP_NUM_THREADS="1")
 def test_cpu_default_is_a_cpu_sized_world_count(tmp_path, capsys):
     train("link_cbf_state.yaml", TINY, run_dir=str(tmp_path / "auto"))
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0] == (f"pacman-train link_cbf_state.yaml: cpu (CPU), {CPU_WORLDS} worlds, run directory "
-                        f"{tmp_path / 'auto'}")
+    assert re.fullmatch(rf"pacman-train link_cbf_state.yaml: PPO on cpu \(CPU, \d+ torch threads\), {CPU_WORLDS} "
+                        rf"worlds, run directory {re.escape(str(tmp_path / 'auto'))}", lines[0]), lines[0]
     assert lines[1].startswith("no CUDA device: training on the CPU with 64 worlds")
     train("link_cbf_state.yaml", [*TINY, "env.num_envs=6"], run_dir=str(tmp_path / "chosen"))
-    assert "cpu (CPU), 6 worlds" in capsys.readouterr().out  # the user's choice stands
+    assert "torch threads), 6 worlds" in capsys.readouterr().out  # the user's choice stands
 
 
-def test_progress_line_during_a_long_collection(tmp_path, capsys, monkeypatch):
+def test_progress_lines_inside_long_phases(tmp_path, capsys, monkeypatch):
+    """The loop names every phase (each collection step, the learning) to the progress reporter,
+    which prints a line once a phase has lasted ``every_s`` (a fake clock here: no test depends on
+    the machine's speed); the benchmark prints its own."""
     from pacman_rl.eval.benchmark import Progress, evaluate
-    from pacman_rl.rl.train import PacmanRunner
+    from pacman_rl.rl import train as T
 
-    monkeypatch.setattr(PacmanRunner, "progress_every_s", 0.0)
-    train("none_state.yaml", [*TINY, "env.num_envs=4", "train.num_steps_per_env=4"], run_dir=str(tmp_path / "r"))
-    out = capsys.readouterr().out
-    assert re.search(r"iteration 1: collecting, step 1/4, [\d,]+ env steps/s, ETA \d+ s", out), out
+    phases = []
+    monkeypatch.setattr(T._Progress, "set", lambda self, phase: phases.append(phase))
+    train("none_state.yaml", [*TINY, "env.num_envs=4", "train.ppo.num_steps_per_env=4", "train.max_iterations=2"],
+          run_dir=str(tmp_path / "r"))
+    assert phases == [*(f"iteration 1/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 1/2: learning", None,
+                      *(f"iteration 2/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 2/2: learning", None]
+    monkeypatch.undo()
+    clock = [100.0]
+    progress = T._Progress(10.0, clock=lambda: clock[0])
+    progress.set("iteration 3/9: learning")
+    clock[0] += 9.0
+    assert progress.poll() is None  # not long enough yet
+    clock[0] += 2.0
+    assert progress.poll() == "  iteration 3/9: learning, 11 s so far"
+    clock[0] += 5.0
+    assert progress.poll() is None  # at most one line every 10 s
+    clock[0] += 5.0
+    assert progress.poll() == "  iteration 3/9: learning, 21 s so far"
+    progress.set(None)
+    clock[0] += 60.0
+    assert progress.poll() is None  # between phases: nothing
+    capsys.readouterr()
     monkeypatch.setattr(Progress, "every_s", 0.0)
     evaluate("statue", throws_n=4, device="cpu")
     assert re.search(r"reset regime: \d+/568 world-steps \(throws 1–4 of 4\), ETA \d+ s", capsys.readouterr().out)
@@ -61,14 +82,14 @@ def test_overrides_accumulate_and_name_themselves():
 
 def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
     run = tmp_path / "run"
-    sets = ["env.num_envs=8", "train.num_steps_per_env=8", "train.max_iterations=1000", "train.save_interval=1000",
-            "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp_hidden_dims=[32]"]
+    sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=1000", "train.save_interval=1000",
+            "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp.hidden_dims=[32]"]
     proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", *sets],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=QUIET_ENV)
     seen = []
     for line in proc.stdout:  # wait until an iteration has finished, then interrupt
         seen.append(line)
-        if "Learning iteration 1/" in line:
+        if line.startswith("iteration 1/1000"):
             proc.send_signal(signal.SIGINT)
             break
     rest, _ = proc.communicate(timeout=300)
@@ -79,7 +100,8 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
     stopped = int(match.group(1))
     assert (run / "latest.pt").is_file() and (run / "resume.pt").is_file()
     saved = torch.load(run / "latest.pt", weights_only=False)
-    assert saved["iter"] == stopped and saved["counters"]["env_steps"] == (stopped + 1) * 64
+    assert saved["iter"] + 1 == stopped and saved["counters"]["env_steps"] == stopped * 64
+    assert (run / f"model_{stopped}.pt").is_file()
     # the run directory is now taken; the printed command continues it
     again = subprocess.run([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run)],
                            capture_output=True, text=True, env=QUIET_ENV)
@@ -88,9 +110,9 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
     done = subprocess.run([*TRAIN, *resume, "--set", *sets, f"train.max_iterations={stopped + 2}"],
                           capture_output=True, text=True, env=QUIET_ENV, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    assert f"resumed {run / 'latest.pt'}: iteration {stopped}, {(stopped + 1) * 64:,} env steps so far" in done.stdout
+    assert f"resumed {run / 'latest.pt'}: {stopped} iterations done, {stopped * 64:,} env steps so far" in done.stdout
     final = torch.load(run / "latest.pt", weights_only=False)
-    assert final["iter"] == stopped + 1 and final["counters"]["env_steps"] == (stopped + 2) * 64
+    assert final["iter"] + 1 == stopped + 2 and final["counters"]["env_steps"] == (stopped + 2) * 64
 
 
 def _cli(*args):
@@ -128,11 +150,29 @@ def test_bad_files_and_numbers_are_one_line_errors(exported, tmp_path):
                          str(half), "--set", "device=cpu", "env.num_envs=2", *TINY), "cannot read checkpoint")
     _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r2"), "--resume",
                          str(exported / "camera" / "latest.pt"), "--set", "device=cpu", "env.num_envs=2", *TINY),
-                    "does not fit this config", "(1, 960) in the checkpoint, (1, 390) here",
-                    "trained for fixed_camera perception, this run has state")
+                    "was trained with perception 'fixed_camera', this config has 'state'")
     for n in ("0", "-5"):
         proc = _cli("eval", "--policy", "statue", "--throws", n)
         assert proc.returncode == 2 and f"argument --throws: must be ≥ 1, got {n}" in proc.stderr
+
+
+def test_resume_errors_name_their_source(exported, tmp_path):
+    """An export given to --resume, a checkpoint of another cell (same shapes) or learner, and a
+    budget already spent: one line each, exit 2, nothing written."""
+    base = ["--set", "device=cpu", "env.num_envs=2", *TINY]
+    state = exported / "state"
+    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "a"), "--resume",
+                         str(state / "export" / "policy.pt"), *base), "is not a training checkpoint (an exported policy?)")
+    _one_line_error(_cli("train", "--config", "none_state.yaml", "--run-dir", str(tmp_path / "b"), "--resume",
+                         str(state / "latest.pt"), *base), "was trained with barrier 'link_cbf', this config has 'none'")
+    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "c"), "--resume",
+                         str(state / "resume.pt"), *base, "train.algorithm=sac"),
+                    "was trained with learner 'ppo', this config has 'sac'")
+    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "d"), "--resume",
+                         str(state / "latest.pt"), *base), "nothing to train: the checkpoint has 1 iterations done")
+    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "e"),
+                         *base, "train.max_iterations=0"), "--set train.max_iterations=0", "must be ≥ 1")
+    assert not any((tmp_path / d).exists() for d in "abcde")
 
 
 def test_quiet_by_default_and_the_module_lists_its_commands():

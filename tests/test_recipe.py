@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 
 import pytest
 import torch
@@ -20,7 +21,7 @@ from pacman_rl.envs.perception import FRAME_H, FRAME_W, clutter_frames, normaliz
 from pacman_rl.robot import g1
 
 TINY = ["device=cpu", "train.actor_hidden_dims=[32,32]", "train.critic_hidden_dims=[32,32]",
-        "train.amp_hidden_dims=[32,32]", "train.amp_pairs_per_env=4", "train.save_interval=1"]
+        "train.amp.hidden_dims=[32,32]", "train.amp.pairs_per_env=4", "train.save_interval=1"]
 
 
 def _zero(env):
@@ -64,13 +65,13 @@ def test_amp_reward_is_half_task_plus_half_of_half_style_not_times_dt():
 
     cfg = load_config("link_cbf_state.yaml", [*TINY, "env.num_envs=4", "train.amp=true"])
     env = DodgeEnv(cfg, amp_features=True)
-    runner = PacmanRunner(env, rsl_rl_config(cfg, env.amp_obs_dim), log_dir=None, device="cpu", cfg=cfg)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
     alg = runner.alg
     obs = env.get_observations()
     with torch.inference_mode():
         actions = alg.act(obs)
         obs, rewards, dones, extras = env.step(actions)
-        style = alg.discriminator.style_reward(torch.cat([alg._amp_state, extras["amp_next"]], -1))
+        style = alg.amp.discriminator.style_reward(torch.cat([alg._amp_state, extras["amp_next"]], -1))
         alg.process_env_step(obs, rewards, dones, extras)
     stored = alg.storage.rewards[0, :, 0]
     torch.testing.assert_close(stored, 0.5 * rewards + 0.5 * (0.5 * style))
@@ -79,12 +80,12 @@ def test_amp_reward_is_half_task_plus_half_of_half_style_not_times_dt():
 
 def test_discriminator_size_weight_decay_and_pairs_per_iteration():
     from pacman_rl.rl.amp import AMPDiscriminator
-    from pacman_rl.rl.train import rsl_rl_config
+    from pacman_rl.rl.train import amp_config
 
-    full = rsl_rl_config(load_config("link_cbf_state.yaml"), 199)["algorithm"]["amp_cfg"]
+    full = amp_config(load_config("link_cbf_state.yaml"), 199, 8192)
     assert full["hidden_dims"] == [1024, 512, 256] and full["weight_decay"] == [1e-3, 1e-2]
     assert full["pairs_per_iteration"] >= 40_000  # at 8192 worlds (the release: ~49 k)
-    small = rsl_rl_config(load_config("link_cbf_state.yaml", ["env.num_envs=1024"]), 199)["algorithm"]["amp_cfg"]
+    small = amp_config(load_config("link_cbf_state.yaml"), 199, 1024)
     assert small["pairs_per_iteration"] * 8 == full["pairs_per_iteration"]  # scales with the worlds
     disc = AMPDiscriminator(398, full["hidden_dims"])
     trunk, head = disc.parameter_groups(full["weight_decay"])
@@ -318,14 +319,14 @@ def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys)
     carry the learning-curve fields; the std floor and the random episode start are in force."""
     from pacman_rl.rl.train import CURVE_FIELDS, train
 
-    train(f"{cell}.yaml", [*TINY, "env.num_envs=16", "train.num_steps_per_env=24", "train.max_iterations=2",
+    train(f"{cell}.yaml", [*TINY, "env.num_envs=16", "train.ppo.num_steps_per_env=24", "train.max_iterations=2",
                            "env.throws.interval=[0.2,0.3]"], run_dir=str(tmp_path))
-    printed = capsys.readouterr().out
-    for field in ("dodge/success_rate", "dodge/throw_hit_rate", "dodge/throw_fall_rate", "dodge/throws_resolved",
-                  "barrier/clearance_during_throws", "amp/style_share"):
-        assert field in printed, field
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iteration ")]
+    assert [line.split()[1] for line in lines] == ["1/2", "2/2"]  # one line per iteration
+    assert all(re.search(r"style 0\.\d\d  ETA \d+:\d\d \(max_iterations\)$", line) for line in lines)
+    assert any(re.search(r"success \S+% hit \S+% fall \S+% of \d+ throws", line) for line in lines)
     rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
-    assert [int(r["iteration"]) for r in rows] == [0, 1] and tuple(rows[0]) == CURVE_FIELDS
+    assert [int(r["iteration"]) for r in rows] == [1, 2] and tuple(rows[0]) == CURVE_FIELDS
     assert int(rows[1]["env_steps"]) == 2 * 16 * 24
     assert sum(float(r["throws_resolved"]) for r in rows) > 0
     ckpt = torch.load(tmp_path / "latest.pt", weights_only=False)
@@ -335,10 +336,10 @@ def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys)
 def test_std_floor_and_random_episode_start():
     from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
 
-    cfg = load_config("none_state.yaml", [*TINY, "env.num_envs=16", "train.amp=false", "train.num_steps_per_env=2"])
-    rl = rsl_rl_config(cfg, None)
-    assert rl["actor"]["distribution_cfg"]["std_range"][0] == 0.05
+    cfg = load_config("none_state.yaml", [*TINY, "env.num_envs=16", "train.amp=false", "train.ppo.num_steps_per_env=2"])
     env = DodgeEnv(cfg)
+    rl = rsl_rl_config(cfg, env)
+    assert rl["actor"]["distribution_cfg"]["std_range"][0] == 0.05
     runner = PacmanRunner(env, rl, log_dir=None, device="cpu", cfg=cfg)
     with torch.no_grad():
         runner.alg.get_policy().distribution.std_param.fill_(0.01)

@@ -16,9 +16,9 @@ from pacman_rl.config import ConfigError
 from pacman_rl.contract import load_policy
 from pacman_rl.rl.train import train
 
-TINY = ["device=cpu", "env.num_envs=8", "train.num_steps_per_env=4", "train.save_interval=1",
-        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp_pairs_per_env=8",
-        "train.amp_hidden_dims=[64,32]"]
+TINY = ["device=cpu", "env.num_envs=8", "train.ppo.num_steps_per_env=4", "train.save_interval=1",
+        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp.pairs_per_env=8",
+        "train.amp.hidden_dims=[64,32]"]
 
 
 def _amp():
@@ -35,13 +35,14 @@ def state_run(tmp_path_factory):
 
 
 def test_run_writes_checkpoints_and_exports(state_run):
-    for name in ("model_0.pt", "model_1.pt", "latest.pt", "export/policy.pt", "export/policy.json",
-                 "export/model_1/policy.pt"):
+    for name in ("model_1.pt", "model_2.pt", "latest.pt", "export/policy.pt", "export/policy.json",
+                 "export/model_2/policy.pt"):
         assert (state_run / name).is_file(), name
     assert not list(state_run.glob("*.tmp"))
     meta = json.loads((state_run / "export" / "policy.json").read_text())
     assert meta["perception"] == "state" and meta["obs_dim"] == 390 and meta["joint_names"][0] == "left_hip_pitch_joint"
     assert meta["layout"]["joint_pos"] == {"start": 6 * 4 + 3 * 4, "frames": 4, "dim": 29}
+    assert meta["iterations"] == 2 and meta["algorithm"] == "ppo"
     ckpt = torch.load(state_run / "latest.pt", weights_only=False)
     assert ckpt["iter"] == 1 and "optimizer_state_dict" in ckpt
 
@@ -53,7 +54,7 @@ def test_export_reproduces_the_training_policy(state_run):
 
     cfg = load_config("link_cbf_state.yaml", [*TINY, "train.amp=false"])
     env = DodgeEnv(cfg)
-    runner = PacmanRunner(env, rsl_rl_config(cfg, None), log_dir=None, device="cpu", cfg=cfg)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
     runner.load(str(state_run / "latest.pt"), load_cfg={"actor": True})
     module, meta = load_policy(state_run / "export")
     obs = env.get_observations()
@@ -71,7 +72,7 @@ def test_resume_continues_iterations_and_optimiser(state_run, tmp_path):
     train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=1000", "train.max_minutes=1e-6"],
           run_dir=str(run), resume=str(run / "latest.pt"))
     ckpt = torch.load(run / "latest.pt", weights_only=False)
-    assert ckpt["iter"] == 2 and (run / "model_2.pt").is_file()
+    assert ckpt["iter"] == 2 and (run / "model_3.pt").is_file()
     before = torch.load(state_run / "latest.pt", weights_only=False)
     assert ckpt["optimizer_state_dict"]["state"][0]["step"] > before["optimizer_state_dict"]["state"][0]["step"]
 
@@ -131,8 +132,8 @@ def test_compact_resume_round_trips(tmp_path):
     """Train 2 iterations and save; resume from ``resume.pt`` into a fresh run: the next
     iteration's actions, and what its PPO losses are made of (per-sample values and probability
     ratios of the stored actions), match the uninterrupted run's on the same rollout up to the
-    fp16 weights. (The optimiser state is not in the file: the update's later minibatch steps
-    differ by Adam's fresh moments.)"""
+    file's rounding (the actor in fp16, the critic in int8 with per-row scales). (The optimiser
+    state is not in the file: the update's later minibatch steps differ by Adam's fresh moments.)"""
     from pacman_rl.config import load_config
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.rl.train import RESUME_LIMIT_BYTES, PacmanRunner, rsl_rl_config
@@ -140,11 +141,12 @@ def test_compact_resume_round_trips(tmp_path):
     torch.manual_seed(0)  # the policy's action noise
     cfg = load_config("link_cbf_state.yaml", [*TINY, "train.amp=false", "train.max_iterations=2"])
     env_a = DodgeEnv(cfg)
-    run_a = PacmanRunner(env_a, rsl_rl_config(cfg, None), log_dir=str(tmp_path / "a"), device="cpu", cfg=cfg)
+    run_a = PacmanRunner(env_a, rsl_rl_config(cfg, env_a), log_dir=str(tmp_path / "a"), device="cpu", cfg=cfg)
     run_a.learn(2)
     resume = tmp_path / "a" / "resume.pt"
     assert resume.stat().st_size < RESUME_LIMIT_BYTES
-    run_b = PacmanRunner(DodgeEnv(cfg), rsl_rl_config(cfg, None), log_dir=None, device="cpu", cfg=cfg)
+    env_b = DodgeEnv(cfg)
+    run_b = PacmanRunner(env_b, rsl_rl_config(cfg, env_b), log_dir=None, device="cpu", cfg=cfg)
     run_b.load(str(resume))
     assert run_b.current_learning_iteration == 1 and run_b.logger.tot_timesteps == run_a.logger.tot_timesteps
     assert run_b.alg.learning_rate == run_a.alg.learning_rate
@@ -160,8 +162,12 @@ def test_compact_resume_round_trips(tmp_path):
         alg_a.compute_returns(obs)
     batch = next(alg_a.storage.mini_batch_generator(1, 1))
     with torch.no_grad():
-        for got, want in zip(_ppo_batch_terms(alg_b, batch), _ppo_batch_terms(alg_a, batch)):
-            torch.testing.assert_close(got, want, rtol=1e-2, atol=1e-3)
+        (values_b, ratios_b), (values_a, ratios_a) = _ppo_batch_terms(alg_b, batch), _ppo_batch_terms(alg_a, batch)
+    print(f"resumed values within {float((values_b - values_a).abs().max()):.2e}, "
+          f"ratios within {float((ratios_b - ratios_a).abs().max()):.2e}")
+    torch.testing.assert_close(ratios_b, ratios_a, rtol=1e-2, atol=1e-3)  # the fp16 actor
+    torch.testing.assert_close(values_b, values_a, rtol=0, atol=1e-2)  # the int8 critic
     ckpt = torch.load(resume, weights_only=False)
     assert "optimizer_state_dict" not in ckpt and ckpt["actor_state_dict"]["mlp.0.weight"].dtype == torch.float16
+    assert ckpt["critic_state_dict"]["mlp.0.weight"]["int8"].dtype == torch.int8
 

@@ -473,6 +473,8 @@ class AMPCfg:
     world: 49 152 at 8192 worlds, the release's ~49 k."""
     num_batches: int = 4
     """Discriminator steps per iteration (the pairs split into this many batches)."""
+    max_grad_norm: float = 1.0
+    """Clip of the discriminator's gradient norm (PPO's clip, which it shared before)."""
 
 
 @dataclass
@@ -600,11 +602,19 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     return _merge(_read_yaml(parent_path, (*seen, path)), raw)
 
 
+def _enabled_shorthand(value):
+    """``section: true/false`` stands for ``section: {enabled: true/false}`` where a mapping meets it."""
+    return {"enabled": value} if isinstance(value, bool) else value
+
+
 def _merge(base: dict, over: dict) -> dict:
     out = dict(base)
     for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+        mine = out.get(key)
+        if isinstance(value, dict) or isinstance(mine, dict):
+            value, mine = _enabled_shorthand(value), _enabled_shorthand(mine)
+        if isinstance(value, dict) and isinstance(mine, dict):
+            out[key] = _merge(mine, value)
         else:
             out[key] = value
     return out
@@ -687,7 +697,7 @@ def _build(cls: type, data: dict, prefix: str, source: str):
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
             if isinstance(value, bool) and "enabled" in {f.name for f in dataclasses.fields(tp)}:
-                value = {"enabled": value}  # `section: false` is short for `section.enabled: false`
+                value = _enabled_shorthand(value)
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}: {dotted}: expected a mapping of {tp.__name__} fields")
             kwargs[key] = _build(tp, value, f"{dotted}.", source)
@@ -787,7 +797,7 @@ def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str
         keys, value = _parse_override(item)
         node = data
         for k in keys[:-1]:
-            nxt = node.setdefault(k, {})
+            nxt = node[k] = _enabled_shorthand(node.get(k, {}))
             if not isinstance(nxt, dict):
                 raise ConfigError(f"--set {item!r}: '{k}' is not a section")
             node = nxt

@@ -145,12 +145,14 @@ def atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iteration: int) -> dict:
-    """The ``policy.json`` contents for a policy trained with ``cfg`` on an actor ``layout``."""
+def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iterations: int) -> dict:
+    """The ``policy.json`` contents for a policy trained with ``cfg`` on an actor ``layout`` for
+    ``iterations`` iterations."""
     cam = cfg.env.camera
     return {
         "format": POLICY_FORMAT,
-        "iteration": iteration,
+        "iterations": iterations,
+        "algorithm": cfg.train.learner,
         "perception": cfg.env.perception,
         "barrier": cfg.env.barrier,
         "obs_dim": obs_dim,

@@ -96,6 +96,8 @@ class DodgeEnv(VecEnv):
         self._feet = torch.as_tensor(ix.foot_bodies, device=dev)
         self.default_joint_pos = torch.tensor(g1.DEFAULT_JOINT_POS, **f32)
         self.action_scale = torch.tensor(g1.ACTION_SCALE, **f32)
+        self.action_reach = g1.action_reach(ix.joint_range)
+        """(29,) per joint, the action that reaches its farther limit (bounded learners' span)."""
         lo, hi = torch.tensor(ix.joint_range, **f32).unbind(-1)
         mid, half = (lo + hi) / 2, (hi - lo) / 2 * env.rewards.soft_joint_limit
         self._soft_lo, self._soft_hi = mid - half, mid + half

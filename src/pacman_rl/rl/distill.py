@@ -97,11 +97,11 @@ class DAgger(Distillation):
         use_teacher = torch.rand(student.shape[0], 1, device=student.device) < self.teacher_mix
         return torch.where(use_teacher, teacher, student)
 
-    def update(self) -> dict[str, float]:
+    def update(self) -> tuple[dict[str, float], dict[str, float]]:
         mix = self.teacher_mix
-        losses = super().update()
-        losses["teacher_mix"] = mix
-        return losses
+        losses, stats = super().update()
+        stats["Distillation/teacher_mix"] = mix
+        return losses, stats
 
     def save(self) -> dict:
         saved = super().save()

@@ -1,96 +1,154 @@
-"""``pacman-train``: PPO (+ AMP) on DodgeEnv through rsl-rl-lib's ``OnPolicyRunner``.
+"""``pacman-train``: one runner for every learner (PPO, SAC, DAgger) on DodgeEnv / WalkEnv.
 
-Owns turning a ``Config`` into rsl-rl's runner configuration, the run directory, atomic
-checkpoints (temp file + rename) with a ``latest.pt``, a policy export at every checkpoint, resume,
-and the multi-process set-up (``torchrun``: one process per GPU over NCCL, or gloo on the CPU; each
-process owns its own worlds and seed, rank 0 alone writes). The environment, the algorithm and the
-exporter live in their own modules.
+Owns turning a ``Config`` into rsl-rl-lib 6.1's runner configuration (``LEARNERS``: one builder
+per learner, no branches elsewhere), the training loop (collection, update, a console line per
+iteration and progress lines inside long phases, learning curves in tensorboard and
+``curve.csv``, a wall-clock budget, stop requests), the run directory, atomic checkpoints (temp
+file + rename) with ``latest.pt``, the compact ``resume.pt``, a policy export at every
+checkpoint, resume, and the multi-process set-up (``torchrun``: one process per GPU over NCCL, or
+gloo on the CPU; each process owns its own worlds and seed, rank 0 alone writes). The learners
+live in ``rl/amp.py`` and ``rl/distill.py``, the environment and the exporter in their modules.
+
+Iterations are counted one way everywhere a user sees them: "iteration n" is the n-th completed
+iteration (1-based), ``model_<n>.pt`` is saved after it, ``curve.csv`` and ``policy.json`` carry n.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import io
 import math
 import os
 import shutil
+import statistics
+import threading
 import time
+import warnings
 from pathlib import Path
 
 import torch
 from rsl_rl.runners import OnPolicyRunner
+from rsl_rl.utils import find_nonfinite, raise_if_nonfinite
+from rsl_rl.utils.logger import Logger
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import Config, ConfigError, config_to_dict, load_config
 from pacman_rl.contract import atomic_write, export_policy, policy_metadata
 from pacman_rl.envs.dodge import CURVE_COUNTS
+from pacman_rl.envs.observations import CRITIC_GROUPS
+
+# ---------------------------------------------------------------------------- runner configuration
 
 
-def rsl_rl_config(cfg: Config, amp_obs_dim: int | None) -> dict:
-    """The runner/algorithm/model dict rsl-rl-lib 5.5.1 expects, from our ``TrainCfg``."""
+def _model(cfg: Config, dims, **extra) -> dict:
     t = cfg.train
+    return {"class_name": "MLPModel", "hidden_dims": list(dims), "activation": t.activation, "obs_normalization": True,
+            **extra}
+
+
+def amp_config(cfg: Config, obs_dim: int, num_envs: int) -> dict:
+    """The ``amp_cfg`` argument of the AMP learners (``rl/amp.py``) for ``obs_dim`` features per
+    state and ``num_envs`` worlds."""
+    a = cfg.train.amp
+    return {"obs_dim": obs_dim, "motion_dir": cfg.env.motion_dir or None, "task_share": a.task_share,
+            "style_weight": cfg.env.rewards.amp_style, "hidden_dims": list(a.hidden_dims),
+            "weight_decay": list(a.weight_decay), "learning_rate": a.learning_rate, "grad_penalty": a.grad_penalty,
+            "max_grad_norm": a.max_grad_norm, "replay_size": a.replay_size,
+            "pairs_per_iteration": a.pairs_per_env * num_envs, "num_batches": a.num_batches}
+
+
+def _ppo(cfg: Config, env) -> dict:
+    p = cfg.train.ppo
+    algorithm = {"class_name": "pacman_rl.rl.amp:AMPPPO" if env.amp else "PPO",
+                 "num_learning_epochs": p.num_learning_epochs, "num_mini_batches": p.num_mini_batches,
+                 "clip_param": p.clip_param, "gamma": p.gamma, "lam": p.lam, "entropy_coef": p.entropy_coef,
+                 "learning_rate": p.learning_rate, "max_grad_norm": p.max_grad_norm, "desired_kl": p.desired_kl,
+                 "schedule": "adaptive"}
+    if env.amp:
+        algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs)
+    actor = _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
+        "class_name": "GaussianDistribution", "init_std": p.init_noise_std, "std_range": [p.min_action_std, 1e6]})
+    return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},  # asymmetric actor-critic
+            "algorithm": algorithm, "actor": actor, "critic": _model(cfg, cfg.train.critic_hidden_dims)}
+
+
+def replay_capacity(cfg: Config, num_envs: int) -> int:
+    """Transitions the SAC replay holds in all."""
+    return cfg.train.sac.replay_per_world * num_envs
+
+
+def _sac(cfg: Config, env) -> dict:
+    s = cfg.train.sac
+    cuda = str(env.device).startswith("cuda")
+    reach = [s.action_bound * float(r) for r in env.action_reach]  # the squashed actions' span per joint
+    network = {}
+    if s.network == "residual":  # batch norm normalises the inputs (FlashSAC): no running normaliser
+        network = {"network_cfg": {"class_name": "rsl_rl.modules.mlp:ResidualMLP", "hidden_dim": s.residual_width},
+                   "obs_normalization": False}
+    actor = _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
+        "class_name": "SquashedGaussianDistribution",
+        "action_range": [[-r for r in reach], reach]}, **network)
+    critic = dict(_model(cfg, cfg.train.critic_hidden_dims, **network), class_name="QMLPModel")
+    capacity = replay_capacity(cfg, env.num_envs)
     algorithm = {
-        "class_name": "pacman_rl.rl.amp:AMPPPO" if t.amp else "PPO",
-        "num_learning_epochs": t.num_learning_epochs,
-        "num_mini_batches": t.num_mini_batches,
-        "clip_param": t.clip_param,
-        "gamma": t.gamma,
-        "lam": t.lam,
-        "entropy_coef": t.entropy_coef,
-        "learning_rate": t.learning_rate,
-        "max_grad_norm": t.max_grad_norm,
-        "desired_kl": t.desired_kl,
-        "schedule": "adaptive",
+        "class_name": "pacman_rl.rl.amp:AMPSAC" if env.amp else "SAC",
+        "num_updates": s.updates_per_step * s.num_steps_per_env, "batch_size": s.batch_size,
+        "num_return_steps": s.num_return_steps, "gamma": s.gamma, "tau": s.tau,
+        "actor_update_interval": s.actor_update_interval,
+        "num_warmup_transitions": min(s.num_warmup_transitions, capacity // 2),  # a small replay still learns
+        "actor_learning_rate": s.actor_learning_rate, "critic_learning_rate": s.critic_learning_rate,
+        "alpha_learning_rate": s.alpha_learning_rate, "max_grad_norm": s.max_grad_norm or None,
+        "weight_decay": s.weight_decay, "init_alpha": s.init_alpha, "target_entropy_std": s.target_entropy_std,
+        "critic_loss_type": s.critic_loss, "num_bins": s.num_bins, "value_range": list(s.value_range),
+        "reward_normalization": s.reward_normalization, "reward_normalization_max_return": s.max_return,
+        "exploration_type": s.exploration, "noise_repeat_exponent": s.noise_repeat_exponent,
+        "max_noise_repeat_steps": s.max_noise_repeat_steps, "use_mixed_precision": s.mixed_precision and cuda,
+        "use_cuda_graph": s.cuda_graph and cuda, "num_critics": s.num_critics, "replay_buffer_capacity": capacity,
     }
-    if t.amp:
-        algorithm["amp_cfg"] = {
-            "obs_dim": amp_obs_dim, "motion_dir": t.motion_dir or None, "task_share": t.amp_task_share,
-            "style_weight": cfg.env.rewards.amp_style, "hidden_dims": list(t.amp_hidden_dims),
-            "weight_decay": list(t.amp_weight_decay), "learning_rate": t.amp_learning_rate,
-            "grad_penalty": t.amp_grad_penalty, "replay_size": t.amp_replay_size,
-            "pairs_per_iteration": t.amp_pairs_per_env * cfg.env.num_envs, "num_batches": t.amp_num_batches,
-        }
-    model = lambda dims: {"class_name": "MLPModel", "hidden_dims": list(dims), "activation": t.activation,  # noqa: E731
-                          "obs_normalization": True}
-    actor = dict(model(t.actor_hidden_dims), distribution_cfg={"class_name": "GaussianDistribution",
-                                                                 "init_std": t.init_noise_std,
-                                                                 "std_range": [t.min_action_std, 1e6]})
-    runner = {"num_steps_per_env": t.num_steps_per_env, "save_interval": t.save_interval, "logger": "tensorboard",
-              "check_for_nan": True}
-    if t.teacher:  # DAgger: the student has the actor's network and observation, the teacher is an export
-        from pacman_rl.rl.distill import resolve_teacher
-
-        return {
-            **runner,
-            "obs_groups": {"student": ["actor"], "teacher": ["teacher"]},
-            "algorithm": {"class_name": "pacman_rl.rl.distill:DAgger", "num_learning_epochs": t.distill_epochs,
-                          "gradient_length": 1, "learning_rate": t.distill_learning_rate,
-                          "max_grad_norm": t.max_grad_norm, "loss_type": "mse",
-                          "mix_iterations": t.teacher_mix_iterations},
-            "student": actor,
-            "teacher": {"class_name": "pacman_rl.rl.distill:TeacherPolicy", "path": str(resolve_teacher(t.teacher))},
-        }
-    return {
-        **runner,
-        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},  # asymmetric actor-critic
-        "algorithm": algorithm,
-        "actor": actor,
-        "critic": model(t.critic_hidden_dims),
-    }
+    if s.symmetry:
+        algorithm["symmetry_cfg"] = {"data_augmentation_func": "pacman_rl.rl.symmetry:data_augmentation",
+                                     "use_data_augmentation": True}
+    if env.amp:
+        algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs)
+    return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},
+            "algorithm": algorithm, "actor": actor, "critic": critic}
 
 
-def _quiet_stdout(verbose: bool):
-    """A context that swallows library prints on stdout unless ``verbose``."""
-    import contextlib
-    import io
+def _dagger(cfg: Config, env) -> dict:
+    """The student has the actor's network and observation, the teacher is an export."""
+    from pacman_rl.rl.distill import resolve_teacher
 
-    return contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+    d = cfg.train.distill
+    student = _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
+        "class_name": "GaussianDistribution", "init_std": cfg.train.ppo.init_noise_std,
+        "std_range": [cfg.train.ppo.min_action_std, 1e6]})
+    return {"obs_groups": {"student": ["actor"], "teacher": ["teacher"]},
+            "algorithm": {"class_name": "pacman_rl.rl.distill:DAgger", "num_learning_epochs": d.epochs,
+                          "gradient_length": 1, "learning_rate": d.learning_rate, "max_grad_norm": d.max_grad_norm,
+                          "loss_type": "mse", "mix_iterations": d.mix_iterations},
+            "student": student,
+            "teacher": {"class_name": "pacman_rl.rl.distill:TeacherPolicy", "path": str(resolve_teacher(d.teacher))}}
 
 
-class _BudgetSpent(Exception):
-    """Raised after an iteration's logging once ``train.max_minutes`` has passed (or, with an
-    argument, once a stop was requested): training saves and ends."""
+LEARNERS = {"ppo": _ppo, "sac": _sac, "dagger": _dagger}
+"""``TrainCfg.learner`` → the builder of its rsl-rl runner configuration."""
 
+
+def rsl_rl_config(cfg: Config, env) -> dict:
+    """The runner/algorithm/model dict rsl-rl-lib 6.1 expects, for the learner ``cfg`` selects."""
+    return {"num_steps_per_env": cfg.train.num_steps_per_env, "save_interval": cfg.train.save_interval,
+            "logger": "tensorboard", "check_for_nan": True, **LEARNERS[cfg.train.learner](cfg, env)}
+
+
+def env_options(cfg: Config) -> dict:
+    """What the learner needs of the environment: AMP features, terminal observations (SAC)."""
+    return {"amp_features": cfg.train.amp.enabled and cfg.train.learner != "dagger",
+            "final_obs": cfg.train.learner == "sac"}
+
+
+# ---------------------------------------------------------------------------- learning curves
 
 CURVE_RATES = {
     "dodge/success_rate": ("curve/survived", "curve/resolved"),
@@ -103,11 +161,11 @@ CURVE_RATES = {
 over the iteration. Over the throws resolved in the iteration (hit, fall, or survived the trial
 window): the dodge success, hit and fall rates; over the steps with a live ball: the mean minimum
 link clearance (m) and the mean Link-CBF value."""
-AMP_STATS = ("amp_style_reward", "amp_task_reward", "amp_style_share")
 CURVE_FIELDS = ("iteration", "env_steps", "train_seconds", "wall_seconds", "throws_resolved",
                 *(k.split("/")[1] for k in CURVE_RATES), "mean_reward", "mean_episode_length", "style_share",
                 "collect_seconds", "learn_seconds")
-"""Columns of ``curve.csv`` (one row per iteration, appended across resumes)."""
+"""Columns of ``curve.csv`` (one row per iteration, appended across resumes; ``iteration`` is
+the count of completed iterations)."""
 
 
 def learning_curve_values(ep_extras: list[dict]) -> dict[str, float]:
@@ -116,19 +174,146 @@ def learning_curve_values(ep_extras: list[dict]) -> dict[str, float]:
     ``ep_extras`` so they are not logged as per-step means."""
     if not ep_extras or CURVE_COUNTS[0] not in ep_extras[0]:
         return {}
-    stacked = torch.stack([torch.stack([torch.as_tensor(e.pop(k), dtype=torch.float32).cpu() for k in CURVE_COUNTS])
+    stacked = torch.stack([torch.stack([torch.as_tensor(e.pop(k), dtype=torch.float32) for k in CURVE_COUNTS])
                            for e in ep_extras])
-    total = dict(zip(CURVE_COUNTS, stacked.sum(0).tolist()))
+    total = dict(zip(CURVE_COUNTS, stacked.sum(0).cpu().tolist()))
     out = {"dodge/throws_resolved": total["curve/resolved"]}
     for key, (num, den) in CURVE_RATES.items():
         out[key] = total[num] / total[den] if total[den] > 0 else math.nan
     return out
 
 
+def _quiet_stdout(verbose: bool):
+    """A context that swallows library prints on stdout unless ``verbose``."""
+    return contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rest = divmod(seconds, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60}:{rest % 60:02d}"
+
+
+def _pct(x: float) -> str:
+    return "–" if math.isnan(x) else f"{100 * x:.0f}%"
+
+
+class _Progress:
+    """A background line every ``every_s`` seconds while one phase of an iteration (collecting or
+    learning) lasts longer than that; the training loop only names the phase (``set``)."""
+
+    def __init__(self, every_s: float, clock=time.monotonic):
+        self.every_s = every_s
+        self.clock = clock
+        self.phase: str | None = None
+        self.since = self.shown = clock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def set(self, phase: str | None) -> None:
+        self.phase, self.since = phase, self.clock()
+
+    def poll(self) -> str | None:
+        """The line due now, if any."""
+        now, phase = self.clock(), self.phase
+        if phase is None or now - self.since < self.every_s or now - self.shown < self.every_s:
+            return None
+        self.shown = now
+        return f"  {phase}, {now - self.since:.0f} s so far"
+
+    def _run(self) -> None:
+        while not self._stop.wait(min(1.0, self.every_s)):
+            line = self.poll()
+            if line:
+                print(line, flush=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+class _BudgetSpent(Exception):
+    """Raised after an iteration's logging once ``train.max_minutes`` has passed (or, with an
+    argument, once a stop was requested): training saves and ends."""
+
+
+# ---------------------------------------------------------------------------- compact resume files
+
+RESUME_FORMAT = "pacman_rl.resume/2"
+OLD_RESUME_FORMATS = ("pacman_rl.resume/1",)
+"""Earlier compact formats that still load (format 1: every weight in fp16, rsl-rl 5.5)."""
+RESUME_LIMIT_BYTES = 5 * 2**20
+"""A compact resume file stays under this (5 MiB), so every trained cell can live in the repo."""
+ACTING_NETWORKS = ("actor_state_dict", "student_state_dict")
+"""Kept in fp16: the policy a resumed run acts with. The other networks (critics, the
+discriminator) are kept in int8 with a scale per output row; the next updates absorb the
+rounding."""
+REBUILT = {"target_critic_state_dict": "critic_state_dict"}
+"""Left out of a resume file and rebuilt from another entry on load (SAC's target critics start
+as copies of the critics)."""
+DROPPED = ("teacher_state_dict",)
+"""Left out: rebuilt by the run itself (DAgger's teacher is read from its export)."""
+
+
+def _is_normaliser(key: str) -> bool:
+    return "normalizer" in key or "normalization" in key
+
+
+def _int8(w: torch.Tensor) -> dict:
+    scale = w.abs().amax(dim=-1, keepdim=True).clamp(min=1e-12) / 127.0
+    return {"int8": torch.round(w / scale).to(torch.int8), "scale": scale.float()}
+
+
+def compact_checkpoint(saved: dict) -> dict:
+    """The resume file of a full checkpoint: the acting network in fp16, the other networks'
+    matrices in int8 (per-row scales; vectors fp16), observation normalisers and integer buffers
+    unchanged, optimiser states and rebuildable networks (``REBUILT``, ``DROPPED``) left out (a
+    resumed run restarts Adam at the saved learning rate), the rest (iteration, counters,
+    learning rate, config) as is. Under 5 MiB for every cell config with AMP, either algorithm."""
+    out = {"format": RESUME_FORMAT}
+    for key, value in saved.items():
+        if key.endswith("optimizer_state_dict") or key in REBUILT or key in DROPPED:
+            continue
+        if key.endswith("_state_dict"):
+            def pack(k, v):
+                if not v.is_floating_point() or _is_normaliser(k):
+                    return v
+                return v.half() if key in ACTING_NETWORKS or v.dim() < 2 else _int8(v)
+            value = {k: pack(k, v) for k, v in value.items()}
+        out[key] = value
+    return out
+
+
+def expand_checkpoint(compact: dict) -> dict:
+    """The inverse of ``compact_checkpoint`` up to rounding: fp32 weights, rebuilt networks."""
+    def unpack(v):
+        if isinstance(v, dict):
+            return v["int8"].float() * v["scale"]
+        return v.float() if v.dtype == torch.float16 else v
+    out = {key: ({k: unpack(v) for k, v in value.items()} if key.endswith("_state_dict") else value)
+           for key, value in compact.items() if key != "format"}
+    for key, source in REBUILT.items():
+        if source in out and "log_alpha" in out:  # an off-policy checkpoint: its critics have targets
+            out[key] = {k: v.clone() for k, v in out[source].items()}
+    return out
+
+
+# ---------------------------------------------------------------------------- the runner
+
+
 class PacmanRunner(OnPolicyRunner):
-    """``OnPolicyRunner`` with atomic checkpoints, ``latest.pt``, exports, a wall-clock budget,
-    learning curves (console, tensorboard, ``curve.csv``), step and time counters that survive a
-    resume, and gloo on the CPU."""
+    """rsl-rl's runner for any learner, with its own loop: a console line per iteration,
+    progress lines in long phases, learning curves, a wall-clock budget, stop requests, atomic
+    checkpoints with ``latest.pt``, ``resume.pt`` and exports, step and time counters that survive
+    a resume, and gloo on the CPU."""
+
+    progress_every_s = 10.0
+    """Seconds between progress lines while one phase of an iteration lasts (long CPU
+    iterations; a GPU iteration is over long before the first)."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, cfg: Config,
                  started: float | None = None, verbose: bool = False):
@@ -142,43 +327,15 @@ class PacmanRunner(OnPolicyRunner):
         self.deadline = self.started + budget_s if budget_s > 0 else None
         self.wall_before = 0.0
         """Wall-clock seconds of earlier invocations of this run (restored on resume)."""
-        super().__init__(env, train_cfg, log_dir=log_dir, device=device)
-        # the git state of this project (not of the installed rsl-rl) goes with each run, quietly
+        with _quiet_stdout(verbose):  # rsl-rl prints its model summaries
+            super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        # the git state of this project (not of the installed rsl-rl) goes with each run
         self.logger.git_status_repos = [str(PROJECT_ROOT)] if (PROJECT_ROOT / ".git").exists() else []
-        init_writer = self.logger.init_logging_writer
+        self.current_learning_iteration = -1  # the index of the last completed iteration
 
-        def quiet_init_writer():
-            with _quiet_stdout(verbose):
-                init_writer()
-
-        self.logger.init_logging_writer = quiet_init_writer
-        self._progress_steps()
-
-    progress_every_s = 10.0
-    """Seconds between progress lines while an iteration collects (long CPU iterations; a GPU
-    iteration is over long before the first)."""
-
-    def _progress_steps(self) -> None:
-        """Count the collected steps of each iteration and print a progress line at most every
-        ``progress_every_s`` seconds."""
-        step = self.alg.process_env_step
-        per_iteration = self.cfg["num_steps_per_env"]
-        state = {"k": 0, "start": time.monotonic(), "shown": time.monotonic()}
-
-        def counted(*args, **kwargs):
-            if state["k"] == 0:
-                state["start"] = state["shown"] = time.monotonic()
-            step(*args, **kwargs)
-            state["k"] = (state["k"] + 1) % per_iteration
-            now = time.monotonic()
-            if state["k"] and now - state["shown"] >= self.progress_every_s:
-                state["shown"] = now
-                rate = state["k"] * self.env.num_envs / (now - state["start"])
-                eta = (per_iteration - state["k"]) * self.env.num_envs / rate
-                print(f"  iteration {self.current_learning_iteration + 1}: collecting, step {state['k']}/"
-                      f"{per_iteration}, {rate:,.0f} env steps/s, ETA {eta:.0f} s", flush=True)
-
-        self.alg.process_env_step = counted
+    @property
+    def iterations_done(self) -> int:
+        return self.current_learning_iteration + 1
 
     def _configure_multi_gpu(self) -> None:
         world = int(os.getenv("WORLD_SIZE", "1"))
@@ -198,51 +355,94 @@ class PacmanRunner(OnPolicyRunner):
         """Wall-clock seconds of this run so far, earlier invocations included."""
         return self.wall_before + time.monotonic() - self.started
 
+    # ------------------------------------------------------------------ the loop
+
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
-        log = self.logger.log
-
-        def log_with_curves(**kwargs):
-            logger = self.logger
-            curve = learning_curve_values(logger.ep_extras)
-            losses = kwargs["loss_dict"]
-            curve.update({f"amp/{k.removeprefix('amp_')}": losses.pop(k) for k in AMP_STATS if k in losses})
-            if logger.ep_extras:
-                logger.ep_extras[0].update(curve)
-            log(**kwargs)
-            if logger.writer is not None:
-                self._append_curve(kwargs, curve)
-            if self.stop_request is not None and self.stop_request.signal is not None:
-                raise _BudgetSpent("interrupted")
-            if self.deadline is not None:
-                spent = torch.tensor([float(time.monotonic() >= self.deadline)], device=self.device)
-                if self.is_distributed:  # every rank stops at the same iteration
-                    torch.distributed.all_reduce(spent, op=torch.distributed.ReduceOp.MAX)
-                if spent.item():
-                    raise _BudgetSpent
-
-        self.logger.log = log_with_curves
+        """Run ``num_learning_iterations`` iterations (fewer if the budget or a stop request ends
+        them), saving every ``save_interval`` and at the end."""
+        if init_at_random_ep_len:
+            self.env.episode_length_buf = torch.randint_like(self.env.episode_length_buf,
+                                                             high=int(self.env.max_episode_length))
+        self.target = self.iterations_done + num_learning_iterations
+        obs = self.env.get_observations().to(self.device)
+        self.alg.train_mode()
+        if self.is_distributed:
+            self.alg.broadcast_parameters()
+        with _quiet_stdout(self.verbose):
+            self.logger.init_logging_writer()
+        steps = self.cfg["num_steps_per_env"]
         try:
-            super().learn(num_learning_iterations, init_at_random_ep_len)
+            with _Progress(self.progress_every_s) as progress:
+                for it in range(self.iterations_done, self.target):
+                    start = time.time()
+                    with torch.inference_mode():
+                        nonfinite: dict[str, torch.Tensor] = {}
+                        for k in range(steps):
+                            progress.set(f"iteration {it + 1}/{self.target}: collecting, step {k + 1}/{steps}")
+                            actions = self.alg.act(obs)
+                            obs, rewards, dones, extras = self.env.step(actions.to(self.env.device))
+                            for source, flag in find_nonfinite(obs, rewards, dones, extras).items():
+                                nonfinite[source] = nonfinite[source] | flag if source in nonfinite else flag
+                            obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+                            self.logger.process_env_step(dones, extras, self.alg.process_env_step(obs, rewards, dones,
+                                                                                                  extras))
+                        raise_if_nonfinite(nonfinite)
+                        collect_time = time.time() - start
+                        start = time.time()
+                        self.alg.compute_returns(obs)
+                    progress.set(f"iteration {it + 1}/{self.target}: learning")
+                    loss_dict, stats_dict = self.alg.update()
+                    progress.set(None)
+                    learn_time = time.time() - start
+                    self.current_learning_iteration = it
+                    self._log(collect_time, learn_time, loss_dict, stats_dict)
+                    if self.logger.writer is not None and self.iterations_done % self.cfg["save_interval"] == 0:
+                        self.checkpoint()
+                    self._check_stop()
+            if self.logger.writer is not None:
+                self.checkpoint()
         except _BudgetSpent as stop:
             if self.logger.writer is not None:
-                self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
-                self.logger.stop_logging_writer()
+                self.checkpoint()
             if not stop.args:
                 print(f"train.max_minutes={self.pacman_cfg.train.max_minutes:g} reached after iteration "
-                      f"{self.current_learning_iteration}", flush=True)
+                      f"{self.iterations_done}", flush=True)
         finally:
-            self.logger.log = log
+            if getattr(self.alg, "release_cuda_graphs", None) is not None and self.is_distributed:
+                self.alg.release_cuda_graphs()
 
-    def _append_curve(self, kwargs: dict, curve: dict) -> None:
-        """One row of ``curve.csv`` in the run directory (header written with the first row)."""
+    def _check_stop(self) -> None:
+        if self.stop_request is not None and self.stop_request.signal is not None:
+            raise _BudgetSpent("interrupted")
+        if self.deadline is not None:
+            spent = torch.tensor([float(time.monotonic() >= self.deadline)], device=self.device)
+            if self.is_distributed:  # every rank stops at the same iteration
+                torch.distributed.all_reduce(spent, op=torch.distributed.ReduceOp.MAX)
+            if spent.item():
+                raise _BudgetSpent
+
+    def _log(self, collect_time: float, learn_time: float, loss_dict: dict, stats_dict: dict) -> None:
+        """tensorboard (rsl-rl's logger; its console block only with ``--verbose``), our console
+        line and the ``curve.csv`` row of the iteration just completed."""
         logger = self.logger
-        mean = lambda buf: sum(buf) / len(buf) if len(buf) else math.nan  # noqa: E731
-        row = {"iteration": kwargs["it"], "env_steps": logger.tot_timesteps, "train_seconds": round(logger.tot_time, 3),
-               "wall_seconds": round(self.wall_seconds, 3), "throws_resolved": curve.get("dodge/throws_resolved", 0),
+        curve = learning_curve_values(logger.ep_extras)
+        if logger.ep_extras:
+            logger.ep_extras[0].update(curve)
+        it = self.current_learning_iteration
+        with _quiet_stdout(self.verbose):
+            logger.log(it=it, start_it=0, total_it=self.target, collect_time=collect_time, learn_time=learn_time,
+                       loss_dict=loss_dict, stats_dict=stats_dict)
+        if logger.writer is None:
+            return
+        rewards = logger.step_buffers.get("Training/mean_reward")
+        row = {"iteration": self.iterations_done, "env_steps": logger.tot_timesteps,
+               "train_seconds": round(logger.tot_time, 3), "wall_seconds": round(self.wall_seconds, 3),
+               "throws_resolved": curve.get("dodge/throws_resolved", 0),
                **{k.split("/")[1]: curve.get(k, math.nan) for k in CURVE_RATES},
-               "mean_reward": mean(logger.rewbuffer), "mean_episode_length": mean(logger.lenbuffer),
-               "style_share": curve.get("amp/style_share", math.nan),
-               "collect_seconds": round(kwargs["collect_time"], 4), "learn_seconds": round(kwargs["learn_time"], 4)}
+               "mean_reward": statistics.mean(rewards) if rewards else math.nan,
+               "mean_episode_length": statistics.mean(logger.length_buffer) if logger.length_buffer else math.nan,
+               "style_share": stats_dict.get("amp/style_share", math.nan),
+               "collect_seconds": round(collect_time, 4), "learn_seconds": round(learn_time, 4)}
         path = Path(logger.log_dir) / "curve.csv"
         new = not path.is_file()
         with open(path, "a", newline="") as f:
@@ -250,10 +450,47 @@ class PacmanRunner(OnPolicyRunner):
             if new:
                 writer.writeheader()
             writer.writerow(row)
+        print(self._console_line(row, collect_time + learn_time), flush=True)
+
+    def _console_line(self, row: dict, iteration_s: float) -> str:
+        """One line: iteration n/total, env steps/s, collection and learning seconds, mean return,
+        the dodge rates over the throws the iteration resolved, the style share, and the ETA to
+        ``max_minutes`` or ``max_iterations``, whichever comes first."""
+        n, steps = row["iteration"], self.cfg["num_steps_per_env"] * self.env.num_envs * self.gpu_world_size
+        left_it = (self.target - n) * iteration_s
+        eta, until = left_it, "max_iterations"
+        if self.deadline is not None and self.deadline - time.monotonic() < left_it:
+            eta, until = self.deadline - time.monotonic(), "max_minutes"
+        parts = [f"iteration {n}/{self.target}", f"{steps / max(iteration_s, 1e-9):,.0f} steps/s",
+                 f"collect {row['collect_seconds']:.2f} s", f"learn {row['learn_seconds']:.2f} s",
+                 f"return {row['mean_reward']:.2f}"]
+        throws = int(row["throws_resolved"])
+        if throws:
+            parts.append(f"success {_pct(row['success_rate'])} hit {_pct(row['throw_hit_rate'])} "
+                         f"fall {_pct(row['throw_fall_rate'])} of {throws} throws")
+        if not math.isnan(row["style_share"]):
+            parts.append(f"style {row['style_share']:.2f}")
+        parts.append(f"ETA {_duration(eta)} ({until})")
+        return "  ".join(parts)
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def checkpoint(self) -> Path:
+        """``model_<n>.pt`` (the full checkpoint after n iterations), ``latest.pt`` (its copy),
+        ``resume.pt`` (the compact resume file) and the exports, each written to a temporary name
+        and renamed. A stop request's second signal waits until they are written."""
+        path = Path(self.logger.log_dir) / f"model_{self.iterations_done}.pt"
+        stop = self.stop_request
+        if stop is not None:
+            stop.saving = True
+        try:
+            self.save(str(path))
+        finally:
+            if stop is not None:
+                stop.saving = False
+        return path
 
     def save(self, path: str, infos: dict | None = None) -> None:
-        """``path`` (the full checkpoint), ``latest.pt`` (its copy), ``resume.pt`` (the compact
-        resume file) and the exports, each written to a temporary name and renamed."""
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
         saved["infos"] = infos
@@ -265,41 +502,58 @@ class PacmanRunner(OnPolicyRunner):
         atomic_write(path, lambda p: torch.save(saved, p))
         atomic_write(path.with_name("latest.pt"), lambda p: shutil.copyfile(path, p))
         atomic_write(path.with_name("resume.pt"), lambda p: torch.save(compact_checkpoint(saved), p))
-        meta = policy_metadata(self.pacman_cfg, self.env.layout, self.env.num_actor_obs, self.current_learning_iteration)
+        meta = policy_metadata(self.pacman_cfg, self.env.layout, self.env.num_actor_obs, self.iterations_done)
         actor = self.alg.get_policy()
         export_policy(actor, path.parent / "export" / path.stem, meta)
         export_policy(actor, path.parent / "export", meta)  # the latest checkpoint's export, kept current
 
-    def _check_shapes(self, path, loaded: dict) -> None:
-        """One line naming the group, the tensor and both shapes when a checkpoint's weights do
-        not fit this run's models (e.g. a camera cell's checkpoint resumed into a state cell)."""
+    def _check_fits(self, path, loaded: dict) -> None:
+        """One line when a checkpoint cannot continue this run: trained for another cell, task or
+        learner, or with weights of other shapes (naming the group, the tensor and both shapes)."""
+        cfg, saved_cfg = self.pacman_cfg, loaded.get("pacman_config", {})
+        env_saved, train_saved = saved_cfg.get("env", {}), saved_cfg.get("train", {})
+        here = {"task": cfg.env.task, "perception": cfg.env.perception, "barrier": cfg.env.barrier,
+                "learner": cfg.train.learner}
+        there = {"task": env_saved.get("task", "dodge"), "perception": env_saved.get("perception"),
+                 "barrier": env_saved.get("barrier"),
+                 "learner": ("dagger" if (train_saved.get("distill", {}) or {}).get("teacher") or train_saved.get("teacher")
+                             else train_saved.get("algorithm", "ppo"))}
+        for key in here:
+            if there[key] is not None and there[key] != here[key]:
+                raise ValueError(f"checkpoint {path} was trained with {key} {there[key]!r}, this config has "
+                                 f"{here[key]!r}: resume it with the config it was trained with")
         saved = self.alg.save()
         for group, state in saved.items():
             if not group.endswith("_state_dict") or group.endswith("optimizer_state_dict") or group not in loaded:
                 continue
-            for name, here in state.items():
-                there = loaded[group].get(name)
-                if torch.is_tensor(here) and torch.is_tensor(there) and there.shape != here.shape:
-                    what = group.removesuffix("_state_dict")
-                    raise ValueError(f"checkpoint {path} does not fit this config: {what} {name} has shape "
-                                     f"{tuple(there.shape)} in the checkpoint, {tuple(here.shape)} here "
-                                     f"(trained for {loaded.get('pacman_config', {}).get('env', {}).get('perception', '?')} "
-                                     f"perception, this run has {self.pacman_cfg.env.perception})")
+            for name, mine in state.items():
+                theirs = loaded[group].get(name)
+                if torch.is_tensor(mine) and torch.is_tensor(theirs) and theirs.shape != mine.shape:
+                    raise ValueError(f"checkpoint {path} does not fit this config: {group.removesuffix('_state_dict')} "
+                                     f"{name} has shape {tuple(theirs.shape)} in the checkpoint, {tuple(mine.shape)} here")
 
     def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None):
         """A full checkpoint or a compact ``resume.pt`` (then without optimiser state: the
         optimisers start afresh at the saved learning rate)."""
         try:
-            loaded = torch.load(path, weights_only=False, map_location=map_location)
+            with warnings.catch_warnings():  # an export given here is reported below, in one line
+                warnings.filterwarnings("ignore", message=".*looks like a TorchScript archive")
+                loaded = torch.load(path, weights_only=False, map_location=map_location)
         except Exception as err:  # noqa: BLE001 - truncated, not a torch file, ...
             raise ValueError(f"cannot read checkpoint {path}: {type(err).__name__}: "
                              f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}") from None
-        if loaded.get("format") == RESUME_FORMAT:
+        if not isinstance(loaded, dict) or "iter" not in loaded:
+            raise ValueError(f"{path} is not a training checkpoint (an exported policy?): resume from a run "
+                             "directory's latest.pt, model_<n>.pt or resume.pt")
+        fmt = loaded.get("format")
+        if fmt is not None and fmt != RESUME_FORMAT and fmt not in OLD_RESUME_FORMATS:
+            raise ValueError(f"{path}: unknown resume format {fmt!r} (this version reads {RESUME_FORMAT})")
+        if fmt is not None:
             loaded = expand_checkpoint(loaded)
             if load_cfg is None:
                 load_cfg = {k.removesuffix("_state_dict"): True for k in loaded if k.endswith("_state_dict")}
                 load_cfg.update(iteration=True, optimizer=False)
-        self._check_shapes(path, loaded)
+        self._check_fits(path, loaded)
         try:
             resumed = self.alg.load(loaded, load_cfg, strict)
         except (RuntimeError, KeyError) as err:
@@ -318,52 +572,23 @@ class PacmanRunner(OnPolicyRunner):
         return loaded["infos"]
 
 
-RESUME_FORMAT = "pacman_rl.resume/1"
-RESUME_LIMIT_BYTES = 5 * 2**20
-"""A compact resume file stays under this (5 MiB), so every trained cell can live in the repo."""
-
-
-def _is_normaliser(key: str) -> bool:
-    return "normalizer" in key or "normalization" in key
-
-
-def compact_checkpoint(saved: dict) -> dict:
-    """The resume file of a full checkpoint: every model weight in fp16 (observation normalisers
-    and integer buffers unchanged), optimiser states left out (a resumed run restarts Adam at the
-    saved learning rate; with them a grid cell would take about twice the 5 MiB), the rest
-    (iteration, counters, learning rate, config) as is. About 4 MB for a grid cell with its
-    discriminator."""
-    out = {"format": RESUME_FORMAT}
-    for key, value in saved.items():
-        if key.endswith("optimizer_state_dict"):
-            continue
-        if key.endswith("_state_dict"):
-            value = {k: v.half() if v.is_floating_point() and not _is_normaliser(k) else v
-                     for k, v in value.items()}
-        out[key] = value
-    return out
-
-
-def expand_checkpoint(compact: dict) -> dict:
-    """The inverse of ``compact_checkpoint`` up to fp16 rounding: fp32 weights again."""
-    return {key: ({k: v.float() if v.dtype == torch.float16 else v for k, v in value.items()}
-                  if key.endswith("_state_dict") else value)
-            for key, value in compact.items() if key != "format"}
+# ---------------------------------------------------------------------------- pacman-train
 
 
 def _check_teacher(cfg: Config) -> None:
-    """One-line errors for a teacher that cannot teach this student (``train.teacher``)."""
+    """One-line errors for a teacher that cannot teach this student (``train.distill.teacher``)."""
     from pacman_rl.rl.distill import teacher_metadata
 
-    meta = teacher_metadata(cfg.train.teacher)
+    teacher = cfg.train.distill.teacher
+    meta = teacher_metadata(teacher)
     if meta.get("perception") != "state":
-        raise ConfigError(f"train.teacher {cfg.train.teacher}: a teacher must be a state-oracle policy, "
+        raise ConfigError(f"train.distill.teacher {teacher}: a teacher must be a state-oracle policy, "
                           f"this one has perception {meta.get('perception')!r}")
     if meta.get("barrier") != cfg.env.barrier:
-        raise ConfigError(f"train.teacher {cfg.train.teacher}: trained with barrier {meta.get('barrier')!r}, "
+        raise ConfigError(f"train.distill.teacher {teacher}: trained with barrier {meta.get('barrier')!r}, "
                           f"the student's cell has {cfg.env.barrier!r} (distil within one barrier mode)")
     if cfg.env.task != "dodge":
-        raise ConfigError("train.teacher: only dodge cells are distilled")
+        raise ConfigError("train.distill.teacher: only dodge cells are distilled")
 
 
 def _device_for_rank(cfg: Config) -> Config:
@@ -396,10 +621,12 @@ def _refuse_existing(out: Path, resume: str | None, force: bool) -> None:
 
 class _StopRequest:
     """SIGINT / SIGTERM while training: the first asks to stop after the current iteration (and
-    save); a second abandons the iteration at once (the last checkpoint stays as it is)."""
+    save); a second abandons the iteration at once (the last checkpoint stays as it is), except
+    while a checkpoint is being written, which finishes first."""
 
     def __init__(self):
         self.signal: int | None = None
+        self.saving = False
         self._previous = {}
 
     def __enter__(self):
@@ -411,6 +638,9 @@ class _StopRequest:
 
     def _handle(self, sig, frame) -> None:
         if self.signal is not None:
+            if self.saving:
+                print("writing the checkpoint first, then stopping", flush=True)
+                return
             raise KeyboardInterrupt
         self.signal = sig
         print("stopping after this iteration (again to abandon it)", flush=True)
@@ -420,6 +650,20 @@ class _StopRequest:
 
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+def _replay_note(cfg: Config, env) -> str | None:
+    """The SAC replay's size and memory, as allocated at the first step."""
+    if cfg.train.learner != "sac":
+        return None
+    obs = env.get_observations()
+    floats = 2 * sum(obs[g].shape[-1] for g in CRITIC_GROUPS) + env.num_actions + 1  # s and s', a, r
+    if env.amp:
+        floats += 1 + 2 * env.amp_obs_dim  # task part, (s, s') features
+    capacity = replay_capacity(cfg, env.num_envs)
+    gb = capacity * (4 * floats + 2) / 1e9  # + done and terminated flags
+    return (f"SAC replay: {cfg.train.sac.replay_per_world} transitions per world, {capacity:,} in all, "
+            f"{gb:.2f} GB on {env.device}")
 
 
 def train(config: str, overrides: list[str], run_dir: str | None = None, resume: str | None = None,
@@ -437,7 +681,7 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
                           "evaluate with the filter")
     if resume is not None and not Path(resume).is_file():
         raise FileNotFoundError(f"checkpoint not found: {resume}")
-    if cfg.train.teacher:
+    if cfg.train.distill.teacher:
         _check_teacher(cfg)
     rank = int(os.getenv("RANK", "0"))
     stem = Path(config).stem
@@ -453,38 +697,42 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
             note += f" with {CPU_WORLDS} worlds instead of the config's (set env.num_envs to choose)"
     cfg = _device_for_rank(cfg)
     hardware = torch.cuda.get_device_name() if device_name == "cuda" else "CPU"
-    print(f"pacman-train {config}: {device_name} ({hardware}), {cfg.env.num_envs} worlds, run directory {out}",
-          flush=True)
+    print(f"pacman-train {config}: {cfg.train.learner.upper()} on {device_name} ({hardware}, "
+          f"{torch.get_num_threads()} torch threads), {cfg.env.num_envs} worlds, run directory {out}", flush=True)
     if note:
         print(note, flush=True)
-    with _quiet_stdout(verbose):  # rsl-rl prints its model summaries and git notes
-        env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, amp_features=cfg.train.amp and not cfg.train.teacher)
-        device = str(env.device)
-        if device == "cuda:0" and torch.cuda.current_device() != 0:
-            device = f"cuda:{torch.cuda.current_device()}"
-        if rank == 0:
-            out.mkdir(parents=True, exist_ok=True)
-        amp_dim = env.amp_obs_dim if env.amp else None
-        runner = PacmanRunner(env, rsl_rl_config(cfg, amp_dim), log_dir=str(out) if rank == 0 else None,
-                              device=device, cfg=cfg, started=started, verbose=verbose)
+    with _quiet_stdout(verbose):  # warp and rsl-rl print start-up notes
+        env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, **env_options(cfg))
+    device = str(env.device)
+    if device == "cuda:0" and torch.cuda.current_device() != 0:
+        device = f"cuda:{torch.cuda.current_device()}"
+    runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=str(out) if rank == 0 else None,
+                          device=device, cfg=cfg, started=started, verbose=verbose)
+    replay = _replay_note(cfg, env)
+    if replay:
+        print(replay, flush=True)
     if resume is not None:
         runner.load(resume, map_location=device)
-        print(f"resumed {resume}: iteration {runner.current_learning_iteration}, "
+        print(f"resumed {resume}: {runner.iterations_done} iterations done, "
               f"{runner.logger.tot_timesteps:,} env steps so far", flush=True)
-        runner.current_learning_iteration += 1  # the saved iteration is complete
-    remaining = cfg.train.max_iterations - runner.current_learning_iteration
-    if remaining > 0:
-        with _StopRequest() as stop:
-            runner.stop_request = stop
-            try:
-                runner.learn(num_learning_iterations=remaining, init_at_random_ep_len=cfg.train.random_episode_start)
-            except KeyboardInterrupt:
-                latest = out / "latest.pt"
-                print(f"abandoned iteration {runner.current_learning_iteration + 1}; "
-                      + (f"resume with: pacman-train --config {config} --run-dir {out} --resume {latest}"
-                         if latest.is_file() else "no checkpoint was written yet"), flush=True)
-                raise SystemExit(130) from None
-        if stop.signal is not None:
-            print(f"stopped after iteration {runner.current_learning_iteration}; resume with: pacman-train "
-                  f"--config {config} --run-dir {out} --resume {out / 'latest.pt'}", flush=True)
+    remaining = cfg.train.max_iterations - runner.iterations_done
+    if remaining <= 0:
+        raise ConfigError(f"nothing to train: the checkpoint has {runner.iterations_done} iterations done and "
+                          f"train.max_iterations is {cfg.train.max_iterations} (raise it to go on)")
+    if rank == 0:  # only now: a run that cannot start leaves no directory behind
+        out.mkdir(parents=True, exist_ok=True)
+    with _StopRequest() as stop:
+        runner.stop_request = stop
+        try:
+            runner.learn(num_learning_iterations=remaining, init_at_random_ep_len=cfg.train.random_episode_start)
+        except KeyboardInterrupt:
+            latest = out / "latest.pt"
+            saved = (f"latest.pt holds iteration {torch.load(latest, weights_only=False)['iter'] + 1}; resume with: "
+                     f"pacman-train --config {config} --run-dir {out} --resume {latest}" if latest.is_file()
+                     else "no checkpoint was written yet")
+            print(f"abandoned iteration {runner.iterations_done + 1} (not saved); {saved}", flush=True)
+            raise SystemExit(130) from None
+    if stop.signal is not None:
+        print(f"stopped after iteration {runner.iterations_done}; resume with: pacman-train "
+              f"--config {config} --run-dir {out} --resume {out / 'latest.pt'}", flush=True)
     return out

@@ -189,3 +189,11 @@ AMP_KEY_BODIES: tuple[str, ...] = (
     "right_shoulder_roll_link", "right_elbow_link", "right_wrist_yaw_link",
 )
 """The 13 key bodies of the AMP discriminator features (SPEC §5)."""
+
+
+def action_reach(joint_range: np.ndarray) -> np.ndarray:
+    """(29,) per joint, the action that reaches the farther joint limit from the default pose,
+    ``max(|lo − q0|, |hi − q0|) / action_scale`` for a (29, 2) joint range in policy order: a
+    bounded policy's actions span ± this (FastSAC's G1 bounds)."""
+    lo, hi = np.asarray(joint_range, dtype=np.float64).T
+    return np.maximum(np.abs(lo - DEFAULT_JOINT_POS), np.abs(hi - DEFAULT_JOINT_POS)) / ACTION_SCALE
