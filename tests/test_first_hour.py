@@ -155,3 +155,100 @@ def test_dependencies_are_bounded_and_pinned_for_ci():
         if name != "torch":  # CPU torch is installed first, from the local wheel
             assert name in pins, f"{name} is not pinned in constraints.txt"
     assert "-c constraints.txt" in (PROJECT_ROOT / ".ci" / "run").read_text()
+
+
+def _cli_error(capsys, entry, *argv):
+    """Run a console entry point that must fail: its one stderr line (exit code 2, no traceback)."""
+    with pytest.raises(SystemExit) as exit_:
+        entry(list(argv))
+    assert exit_.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_play_refuses_a_policy_that_does_not_match_its_json(exported, tmp_path, capsys):
+    from pacman_rl.cli import play_main
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(exported / "state" / "export", mixed)
+    shutil.copy(exported / "camera" / "export" / "policy.pt", mixed / "policy.pt")  # a 960-input camera actor
+    line = _cli_error(capsys, play_main, "--policy", str(mixed), "--seconds", "1", "--no-realtime")
+    assert line.startswith(f"error: policy {mixed}") and "expects 960 inputs" in line and "has 390" in line, line
+
+
+def test_play_on_the_g1_without_its_sdk_points_to_the_dry_run(exported, capsys):
+    from pacman_rl.cli import play_main
+
+    try:  # with the SDK installed this path would talk to a robot
+        import unitree_sdk2py  # noqa: F401
+        pytest.skip("unitree_sdk2py is installed")
+    except ImportError:
+        pass
+    line = _cli_error(capsys, play_main, "--policy", str(exported / "state" / "export"), "--backend", "unitree")
+    assert line.startswith("error: --backend unitree needs unitree_sdk2py") and "--dry-run" in line, line
+
+
+def test_play_needs_a_positive_duration(exported, capsys):
+    from pacman_rl.cli import play_main
+
+    for seconds in ("-1", "0", "inf"):
+        line = _cli_error(capsys, play_main, "--policy", str(exported / "state" / "export"), "--seconds", seconds)
+        assert line == (f"error: argument --seconds: must be a finite number > 0, got {seconds} "
+                        "(pacman-play --help lists the flags)")
+
+
+def test_a_bad_override_names_the_override_not_the_file(tmp_path, capsys):
+    from pacman_rl.cli import train_main
+
+    run = tmp_path / "run"
+    cases = [("env.num_envz=8", "--set env.num_envz=8: unknown key 'env.num_envz' (valid: barrier, barriers,"),
+             ("env.num_envs=many", "--set env.num_envs=many: env.num_envs: expected int, got str 'many'"),
+             ("env.throws={radius: 0.1}", "--set env.throws={radius: 0.1}: env.throws.radius: expected a pair")]
+    for item, words in cases:
+        line = _cli_error(capsys, train_main, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", item)
+        assert line.startswith(f"error: {words}"), line
+    assert not run.exists()
+    typo = tmp_path / "typo.yaml"  # the same mistake in a file still names the file
+    typo.write_text("defaults: base.yaml\nenv:\n  num_envz: 8\n")
+    (tmp_path / "base.yaml").write_text((PROJECT_ROOT / "configs" / "base.yaml").read_text())
+    line = _cli_error(capsys, train_main, "--config", str(typo), "--run-dir", str(run))
+    assert line.startswith(f"error: {typo.resolve()}: unknown key 'env.num_envz'"), line
+
+
+def test_a_bad_barrier_lists_what_training_takes(tmp_path, capsys):
+    from pacman_rl.cli import train_main
+
+    line = _cli_error(capsys, train_main, "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "run"),
+                      "--set", "env.barrier=foo")
+    assert line.startswith("error: --set env.barrier=foo: env.barrier: expected one of none|link_cbf|joint_cbf "
+                           "(joint_cbf_filter is evaluation-only: train joint_cbf, evaluate it with pacman-eval "
+                           "--barrier-filter), got str 'foo'"), line
+    assert load_config("base.yaml", ["env.barrier=joint_cbf_filter"]).env.barrier == "joint_cbf_filter"  # eval's
+
+
+def test_a_failed_grid_names_its_input_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    from pacman_rl.cli import eval_main
+
+    monkeypatch.chdir(tmp_path)
+    for regime in ("both", "reset"):
+        line = _cli_error(capsys, eval_main, "--grid", "nosuch/", "--regime", regime)
+        assert line.startswith("error: no such folder: nosuch/"), line
+    runs = tmp_path / "runs" / "none_state" / "export"  # a cell whose policy.pt is not TorchScript
+    runs.mkdir(parents=True)
+    (runs / "policy.json").write_text('{"format": "pacman_rl.policy/1", "perception": "state", "barrier": "none"}')
+    (runs / "policy.pt").write_bytes(b"not a policy")
+    line = _cli_error(capsys, eval_main, "--grid", "runs", "--regime", "reset", "--throws", "2", "--device", "cpu")
+    assert line.startswith("error: cannot load policy"), line
+    line = _cli_error(capsys, eval_main, "--grid", "runs", "--throws", "2", "--device", "cpu")
+    assert "no walk policy export" in line and "--regime reset" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]  # no eval_grid/ left behind
+
+
+def test_eval_without_a_policy_says_it_evaluates_the_statue(capsys):
+    from pacman_rl.cli import eval_main
+
+    eval_main(["--throws", "1", "--device", "cpu"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("no --policy: evaluating the statue floor") and "--policy PATH/policy.pt" in lines[0]
+    assert re.match(r"success [01]/1 = ", lines[-1]), lines[-1]

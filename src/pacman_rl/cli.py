@@ -17,6 +17,13 @@ def _fail(message: str) -> None:
     raise SystemExit(2)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a bad flag reported as one line (not the usage block), exit code 2."""
+
+    def error(self, message: str) -> None:
+        _fail(f"{message} ({self.prog} --help lists the flags)")
+
+
 def _run(fn, args) -> None:
     from pacman_rl.sim.scene import AssetError
 
@@ -48,8 +55,18 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def train_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO + AMP.")
+    ap = _Parser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO + AMP.")
     ap.add_argument("--config", required=True, help="YAML path, or a bare name in the project's configs/")
     ap.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                     help="override config fields (repeatable; later items win)")
@@ -87,8 +104,8 @@ def _exit_if_cuda() -> None:
 
 
 def eval_main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="pacman-eval", description="Controlled dodge benchmark (seeded throws).")
-    ap.add_argument("--policy", default="statue", help="statue | zero | PATH/policy.pt")
+    ap = _Parser(prog="pacman-eval", description="Controlled dodge benchmark (seeded throws).")
+    ap.add_argument("--policy", default=None, help="statue (the default: the statue floor) | zero | PATH/policy.pt")
     ap.add_argument("--grid", default=None, help="runs directory: evaluate every cell of the grid")
     ap.add_argument("--regime", default=None, choices=["reset", "deployment", "both"],
                     help="default: both with --grid, else reset (both: only with --grid)")
@@ -120,20 +137,23 @@ def eval_main(argv=None) -> None:
 
         if args.regime == "both":
             raise ValueError("--regime both needs --grid; evaluate one policy with --regime reset or deployment")
-        result = evaluate(args.policy, args.throws, args.seed, args.regime or "reset", args.device, args.num_envs,
-                          args.out, args.perception, args.barrier_filter, args.walk_policy, args.rounds,
-                          args.record, args.record_throws)
+        if args.policy is None:
+            print("no --policy: evaluating the statue floor (the frozen default pose); pass --policy "
+                  "PATH/policy.pt to evaluate a trained policy", flush=True)
+        result = evaluate(args.policy or "statue", args.throws, args.seed, args.regime or "reset", args.device,
+                          args.num_envs, args.out, args.perception, args.barrier_filter, args.walk_policy,
+                          args.rounds, args.record, args.record_throws)
         print(result.summary())
 
     _run(run, ap.parse_args(argv))
 
 
 def play_main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="pacman-play", description="50 Hz deploy loop on a CPU MuJoCo robot or a G1.")
+    ap = _Parser(prog="pacman-play", description="50 Hz deploy loop on a CPU MuJoCo robot or a G1.")
     ap.add_argument("--policy", required=True, help="export directory (policy.pt + policy.json)")
     ap.add_argument("--walk-policy", default=None)
     ap.add_argument("--backend", default="mujoco", choices=["mujoco", "unitree"])
-    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seconds", type=_positive_float, default=10.0, help="how long to run the loop, s")
     ap.add_argument("--throws", type=int, default=3, help="simulated robot: seeded throws, one every --every s")
     ap.add_argument("--every", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=0)
@@ -158,10 +178,15 @@ def play_main(argv=None) -> None:
         if args.backend == "mujoco":
             backend = sim
         else:
-            from pacman_rl.deploy.unitree import G1LowLevel
+            from pacman_rl.deploy.unitree import SDK_SOURCE, G1LowLevel, SDKMissingError
 
-            backend = G1LowLevel(meta, dry_run=args.dry_run, sim=sim,
-                                 camera=sim.camera if sim is not None else None)
+            try:
+                backend = G1LowLevel(meta, dry_run=args.dry_run, sim=sim,
+                                     camera=sim.camera if sim is not None else None)
+            except SDKMissingError as err:
+                raise ValueError(f"--backend unitree needs unitree_sdk2py to drive the robot ({err.missing} not "
+                                 f"importable): install it from {SDK_SOURCE}, or pass --dry-run to check every "
+                                 "command against a simulated G1 without it") from None
         recorder = None
         if args.record:
             from pacman_rl.viz.record import LoopRecorder

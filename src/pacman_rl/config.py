@@ -2,8 +2,11 @@
 
 Owns the schema and the defaults (the paper's values). A YAML file may name a parent with
 ``defaults: base.yaml`` (resolved next to the file) and then lists only what it changes. Every key
-is checked against the dataclasses: an unknown key or a wrong type raises ``ConfigError`` with one
-line naming the key. This module must not import the simulator or torch.
+is checked against the dataclasses: an unknown key, a wrong type or a value out of range raises
+``ConfigError`` with one line naming the key and where it came from (the file, or the ``--set``
+item). A field's ``evaluation_only`` metadata names values that only ``pacman-eval`` uses (training
+refuses them) and how to get them: an error message lists them apart from the trainable ones. This module must not
+import the simulator or torch.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ Range = tuple[float, float]
 
 
 class ConfigError(ValueError):
-    """A malformed config: the message is one line naming the file and key."""
+    """A malformed config: the message is one line naming the file (or the ``--set`` item) and key."""
 
 
 @dataclass
@@ -306,7 +309,9 @@ class EnvCfg:
     """dodge: DodgeEnv; walk: WalkEnv (velocity-command locomotion for the deployment regime)."""
     perception: Literal["state", "fixed_camera", "gimbal", "none"] = "state"
     """What the actor sees of the ball: ground-truth state, the masked depth camera, or nothing (walk)."""
-    barrier: Literal["none", "link_cbf", "joint_cbf", "joint_cbf_filter"] = "none"
+    barrier: Literal["none", "link_cbf", "joint_cbf", "joint_cbf_filter"] = field(
+        default="none", metadata={"evaluation_only": {
+            "joint_cbf_filter": "train joint_cbf, evaluate it with pacman-eval --barrier-filter"}})
     """Barrier mode: none; link_cbf (Link-CBF reward); joint_cbf (Joint-CBF shaping, the policy's
     target is executed); joint_cbf_filter (EVALUATION ONLY: executes the Joint-CBF projection
     q + v*·Δt of the policy's target, computed from the ground-truth ball state)."""
@@ -479,9 +484,11 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
-def _type_name(tp: Any) -> str:
+def _type_name(tp: Any, evaluation_only: dict | None = None) -> str:
     if typing.get_origin(tp) is Literal:
-        return "one of " + "|".join(map(str, typing.get_args(tp)))
+        only = evaluation_only or {}
+        shown = "one of " + "|".join(str(v) for v in typing.get_args(tp) if v not in only)
+        return shown + "".join(f" ({v} is evaluation-only: {how})" for v, how in only.items())
     if typing.get_origin(tp) is tuple:
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -490,9 +497,10 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+def _coerce(value: Any, tp: Any, key: str, source: str, evaluation_only: dict | None = None) -> Any:
     origin = typing.get_origin(tp)
-    bad = ConfigError(f"{source}: {key}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
+    bad = ConfigError(f"{source}: {key}: expected {_type_name(tp, evaluation_only)}, got {type(value).__name__} "
+                      f"{value!r}")
     if origin is Literal:
         if value not in typing.get_args(tp):
             raise bad
@@ -532,31 +540,40 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
     return value
 
 
-def _build(cls: type, data: dict, prefix: str, source: str):
+def _build(cls: type, data: dict, prefix: str, source_of):
+    """``cls`` from the mapping ``data``; ``source_of(dotted_key)`` names where a bad key came from."""
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in data.items():
         dotted = f"{prefix}{key}"
-        if key not in names:
-            raise ConfigError(f"{source}: unknown key '{dotted}' (valid: {', '.join(sorted(names))})")
+        if key not in fields:
+            raise ConfigError(f"{source_of(dotted)}: unknown key '{dotted}' (valid: {', '.join(sorted(fields))})")
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
             if not isinstance(value, dict):
-                raise ConfigError(f"{source}: {dotted}: expected a mapping of {tp.__name__} fields")
-            kwargs[key] = _build(tp, value, f"{dotted}.", source)
+                raise ConfigError(f"{source_of(dotted)}: {dotted}: expected a mapping of {tp.__name__} fields")
+            kwargs[key] = _build(tp, value, f"{dotted}.", source_of)
         else:
-            kwargs[key] = _coerce(value, tp, dotted, source)
+            kwargs[key] = _coerce(value, tp, dotted, source_of(dotted), fields[key].metadata.get("evaluation_only"))
     return cls(**kwargs)
 
 
 def config_from_dict(data: dict, source: str = "config", overridden: dict[str, str] | None = None) -> Config:
     """Validate a nested mapping into a ``Config`` (unknown keys, wrong types and out-of-range
     values raise). ``overridden`` maps dotted keys to the ``--set`` item that gave them, so an
-    error about such a key names the override instead of ``source``."""
+    error about such a key (or a key inside such a section) names the override instead of ``source``."""
     overridden = overridden or {}
-    cfg = _build(Config, data, "", source)
-    _check_ranges(cfg, lambda key: overridden.get(key, source))
+
+    def source_of(key: str) -> str:
+        parts = key.split(".")
+        for n in range(len(parts), 0, -1):
+            if ".".join(parts[:n]) in overridden:
+                return overridden[".".join(parts[:n])]
+        return source
+
+    cfg = _build(Config, data, "", source_of)
+    _check_ranges(cfg, source_of)
     return cfg
 
 

@@ -203,3 +203,25 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ValueError(f"cannot load policy {path} (truncated or not a TorchScript export?): {first}") from None
     return module, meta
+
+
+def policy_input_size(module) -> int | None:
+    """The input size an exported actor's observation normaliser was built for (None: no normaliser)."""
+    mean = getattr(getattr(module, "obs_normalizer", None), "_mean", None)
+    return int(mean.shape[-1]) if isinstance(mean, torch.Tensor) else None
+
+
+def check_policy(module, obs_dim: int, name: str, observation: str) -> None:
+    """One-line ``ValueError`` unless ``module`` maps a (1, ``obs_dim``) observation to 29 actions
+    (``name``: the policy as the user gave it; ``observation``: what the observation is)."""
+    expect = policy_input_size(module)
+    if expect is not None and expect != obs_dim:
+        raise ValueError(f"policy {name} expects {expect} inputs, the {observation} has {obs_dim}")
+    try:
+        with torch.no_grad():
+            out = module(torch.zeros(1, obs_dim))
+    except RuntimeError as err:
+        raise ValueError(f"policy {name} does not accept the ({obs_dim},) {observation}: "
+                         f"{str(err).strip().splitlines()[0]}") from None
+    if out.shape[-1] != g1.NUM_JOINTS:
+        raise ValueError(f"policy {name} outputs {out.shape[-1]} actions, the G1 has {g1.NUM_JOINTS}")

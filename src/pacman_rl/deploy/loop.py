@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pacman_rl.contract import load_policy
+from pacman_rl.contract import check_policy, load_policy
 from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBackend, RobotState, check_capabilities
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
@@ -65,6 +65,7 @@ class _Policy:
     def __init__(self, path):
         self.module, self.meta = load_policy(path)
         self.builder = ObservationBuilder(self.meta)
+        check_policy(self.module, int(self.meta["obs_dim"]), str(path), "observation its policy.json describes")
         self.default = np.asarray(self.meta["default_joint_pos"])
         self.scale = np.asarray(self.meta["action_scale"])
         for _ in range(3):  # TorchScript profiles its first calls: keep that out of the control loop

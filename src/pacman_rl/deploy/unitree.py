@@ -46,8 +46,18 @@ then 35 × (mode, q, dq, tau, kp, kd, reserve), then reserve[4] and crc — 1004
 packing in ``unitree_sdk2py/utils/crc.py`` (``__packFmtHGLowCmd``)."""
 
 
+SDK_SOURCE = "github.com/unitreerobotics/unitree_sdk2_python"
+"""Where to install ``unitree_sdk2py`` from."""
+
+
 class SDKMissingError(ImportError):
-    """The real G1 backend was requested but ``unitree_sdk2py`` is not importable."""
+    """The real G1 backend was requested but ``unitree_sdk2py`` is not importable (``missing``: the
+    module that failed)."""
+
+    def __init__(self, missing: str):
+        self.missing = missing
+        super().__init__(f"the real G1 backend needs unitree_sdk2py ({missing} not importable): install it from "
+                         f"{SDK_SOURCE}, or use G1LowLevel(meta, dry_run=True)")
 
 
 class CommandError(ValueError):
@@ -146,9 +156,7 @@ def _import_sdk():
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowCmd_, LowState_
         from unitree_sdk2py.utils.crc import CRC
     except ImportError as err:
-        raise SDKMissingError(
-            f"the real G1 backend needs unitree_sdk2py ({err.name or err} not importable): install it from "
-            "github.com/unitreerobotics/unitree_sdk2_python, or use G1LowLevel(meta, dry_run=True)") from None
+        raise SDKMissingError(err.name or str(err)) from None
     return dict(init=ChannelFactoryInitialize, Publisher=ChannelPublisher, Subscriber=ChannelSubscriber,
                 new_cmd=unitree_hg_msg_dds__LowCmd_, LowCmd_=LowCmd_, LowState_=LowState_, CRC=CRC)
 

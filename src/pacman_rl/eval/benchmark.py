@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from pacman_rl.config import Config, load_config
+from pacman_rl.contract import check_policy, load_policy
 from pacman_rl.envs.dodge import TRIAL_STEPS
 from pacman_rl.envs.launcher import Throws, seeded_throws
 
@@ -89,43 +90,21 @@ class PolicyAdapter:
         self.module = None
         self.meta: dict = {}
         if spec not in ("statue", "zero"):
-            from pacman_rl.contract import load_policy
-
             self.module, self.meta = load_policy(spec)
         self.perception = perception or self.meta.get("perception", "state")
         self.barrier_filter = barrier_filter
         self.freeze = spec == "statue"
 
     def check_input(self, obs_dim: int) -> None:
-        """One-line error when the module's input size is not the observation's."""
-        if self.module is None:
-            return
-        expect = _input_size(self.module)
-        if expect is not None and expect != obs_dim:
-            raise ValueError(f"policy {self.spec} expects {expect} inputs, the {self.perception} observation "
-                             f"has {obs_dim}")
-        try:
-            with torch.no_grad():
-                out = self.module(torch.zeros(1, obs_dim))
-        except RuntimeError as err:
-            raise ValueError(f"policy {self.spec} does not accept a ({obs_dim},) {self.perception} observation: "
-                             f"{str(err).strip().splitlines()[0]}") from None
-        if out.shape[-1] != 29:
-            raise ValueError(f"policy {self.spec} outputs {out.shape[-1]} actions, the G1 has 29")
+        """One-line error when the module does not take the observation or give 29 actions."""
+        if self.module is not None:
+            check_policy(self.module, obs_dim, self.spec, f"{self.perception} observation")
 
     def __call__(self, actor_obs: torch.Tensor) -> torch.Tensor:
         if self.module is None:
             return torch.zeros(actor_obs.shape[0], 29, device=actor_obs.device)
         with torch.no_grad():
             return self.module(actor_obs.cpu()).to(actor_obs.device)
-
-
-def _input_size(module) -> int | None:
-    normalizer = getattr(module, "obs_normalizer", None)
-    mean = getattr(normalizer, "_mean", None)
-    if isinstance(mean, torch.Tensor):
-        return int(mean.shape[-1])
-    return None
 
 
 def eval_config(policy: PolicyAdapter, num_envs: int, device: str, seed: int) -> Config:
@@ -369,17 +348,20 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
 
     The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml).
-    ``jobs`` > 1 evaluates that many entries at once in worker processes (same rows, same order)."""
+    ``jobs`` > 1 evaluates that many entries at once in worker processes (same rows, same order).
+    The input is checked before anything runs, and ``out`` is written only once every row is in,
+    so a grid that fails leaves nothing behind."""
+    if not Path(runs_dir).is_dir():
+        raise FileNotFoundError(f"no such folder: {runs_dir} (--grid takes the folder that holds the training runs)")
+    cells = find_cells(runs_dir)
     walk_path = find_walk_policy(runs_dir)
     if "deployment" in regimes and walk_path is None:
-        raise FileNotFoundError(f"no walk policy export (perception 'none') under {runs_dir}: train "
-                                "configs/walk.yaml, or evaluate the reset regime only (--regime reset)")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+        raise FileNotFoundError(f"no walk policy export (perception 'none') under {runs_dir}: the deployment regime "
+                                f"needs one (pacman-train --config walk.yaml --run-dir {Path(runs_dir) / 'walk'}), "
+                                "or evaluate the reset regime only (--regime reset)")
     throws = seeded_throws(throws_n, seed)
-    (out / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
     entries = []
-    for (barrier, perception), path in sorted(find_cells(runs_dir).items()):
+    for (barrier, perception), path in sorted(cells.items()):
         variants = [(barrier, False)] + ([("joint_cbf_filter", True)] if barrier == "joint_cbf" else [])
         for column, use_filter in variants:
             for regime in regimes:
@@ -398,6 +380,9 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
             rows = list(pool.map(run, entries))
     else:
         rows = [run(entry) for entry in entries]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
     _write_csv(rows, out / "results.csv")
     (out / "results.md").write_text(results_markdown(rows, throws_n, seed))
     plot_success_vs_observability(rows, out / "success_vs_observability.png")
