@@ -1,12 +1,11 @@
 """The robot side's contract: backend capabilities checked at start, pose sources, one walk ↔ dodge
-switch for the benchmark and the deploy loop, no simulator on the robot, deadline misses, and the
-G1 command path fed by a simulated robot with the SDK replaced at its import boundary."""
+switch for the benchmark and the deploy loop, no simulator on the robot, and the G1 command path
+fed by a simulated robot with the SDK replaced at its import boundary."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
-import time
 import types
 
 import numpy as np
@@ -176,29 +175,6 @@ print('ok')
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PROJECT_ROOT)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
-
-
-# ---------------------------------------------------------------------------- real time
-
-
-class _Slow(MujocoBackend):
-    def __init__(self, slow_at: int):
-        super().__init__()
-        self.slow_at, self.reads = slow_at, 0
-
-    def read_state(self):
-        self.reads += 1
-        if self.reads == 2 * self.slow_at:  # run() reads once per step before step() does
-            time.sleep(0.05)
-        return super().read_state()
-
-
-def test_a_late_step_holds_the_last_target(exports):
-    loop = DeployLoop(exports["link_cbf_state"], _Slow(slow_at=6), realtime=True)
-    stats = loop.run(0.3)
-    assert stats.misses == 1
-    late = next(i for i, lat in enumerate(stats.latencies) if lat > loop.dt)
-    np.testing.assert_array_equal(stats.targets[late], stats.targets[late - 1])
 
 
 # ---------------------------------------------------------------------------- the G1 path

@@ -1,14 +1,16 @@
-"""The 50 Hz deploy loop on the CPU MuJoCo backend, and the sim-to-real observation contract."""
+"""The 50 Hz deploy loop on the CPU MuJoCo backend (its timing on a fake clock, never the machine's
+speed; falls and hits counted once each), and the sim-to-real observation contract."""
 
 from __future__ import annotations
 
 import json
 
 import numpy as np
+import pytest
 import torch
 from conftest import cpu_config
 
-from pacman_rl.config import load_config
+from pacman_rl.config import EnvCfg, load_config
 from pacman_rl.deploy.backend import RobotState
 from pacman_rl.contract import policy_metadata
 from pacman_rl.deploy.loop import DeployLoop, projected_gravity_np
@@ -40,12 +42,100 @@ def _export(tmp_path, perception: str, scale: float):
     return tmp_path
 
 
-def test_zero_action_loop_runs_at_50hz_without_deadline_misses(tmp_path):
-    loop = DeployLoop(_export(tmp_path, "state", 0.0), MujocoBackend(), realtime=True)
+class _FakeClock:
+    """Wall time, s, that moves only when the loop sleeps or a backend spends it (``advance``)."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
+
+
+class _Timed(MujocoBackend):
+    """The MuJoCo robot whose state reading costs 5 ms of the fake clock, and 50 ms at read ``late_at``."""
+
+    def __init__(self, clock: _FakeClock, late_at: int | None = None):
+        super().__init__()
+        self.clock, self.late_at, self.reads = clock, late_at, 0
+
+    def read_state(self):
+        self.clock.now += 0.05 if self.reads == self.late_at else 0.005
+        self.reads += 1
+        return super().read_state()
+
+
+def test_zero_action_loop_paces_every_step_to_the_period(tmp_path):
+    clock = _FakeClock()
+    loop = DeployLoop(_export(tmp_path, "state", 0.0), _Timed(clock), realtime=True, clock=clock, sleep=clock.sleep)
     stats = loop.run(10.0)
-    print(stats.summary())
     assert len(stats.latencies) == 500 and stats.misses == 0
+    assert np.allclose(stats.latencies, 0.005)
+    # run() reads the state once more per step (throw timing): 5 ms each, inside the 20 ms that step() fills
+    assert clock.now == pytest.approx(500 * (loop.dt + 0.005))
     assert np.allclose(np.stack(stats.targets), g1.DEFAULT_JOINT_POS)  # zero action = the default targets
+
+
+def test_a_late_step_holds_the_last_target_and_counts_a_miss(tmp_path):
+    clock = _FakeClock()
+    loop = DeployLoop(_export(tmp_path, "state", 0.02), _Timed(clock, late_at=6), realtime=True, clock=clock,
+                      sleep=clock.sleep)
+    sent = [loop.step() for _ in range(12)]
+    stats = loop.stats
+    assert stats.misses == 1 and stats.latencies[6] == pytest.approx(0.05)
+    with torch.no_grad():
+        action = loop.dodge.module(torch.tensor(stats.observations[6], dtype=torch.float32).unsqueeze(0))[0]
+    late_target = g1.DEFAULT_JOINT_POS + g1.ACTION_SCALE * action.double().numpy()
+    assert not np.array_equal(late_target, sent[5])  # the policy did ask for something new ...
+    np.testing.assert_array_equal(sent[6], sent[5])  # ... but the late target was dropped: the last one held
+    assert not np.array_equal(sent[7], sent[6])  # the next step, on time, sends its own
+    assert clock.now == pytest.approx(11 * loop.dt + 0.05)  # steps on time fill their period; the late one does not
+
+
+def test_without_realtime_a_slow_step_is_sent_and_nothing_sleeps(tmp_path):
+    clock = _FakeClock()
+    loop = DeployLoop(_export(tmp_path, "state", 0.02), _Timed(clock, late_at=2), realtime=False, clock=clock,
+                      sleep=clock.sleep)
+    sent = [loop.step() for _ in range(4)]
+    assert loop.stats.misses == 0 and not np.array_equal(sent[2], sent[1])
+    assert clock.now == pytest.approx(3 * 0.005 + 0.05)  # timing still measured, no pacing
+
+
+class _Scripted(MujocoBackend):
+    """The MuJoCo robot reporting scripted hit and fall flags, one pair per control step."""
+
+    def __init__(self, hit, fell):
+        super().__init__()
+        self.hit, self.fell, self.k = hit, fell, -1
+
+    def send_targets(self, q_target):
+        super().send_targets(q_target)
+        self.k += 1
+
+    def events(self):
+        return {"hit": self.hit[self.k], "fell": self.fell[self.k]}
+
+
+def test_a_fall_counts_once_and_a_throw_hits_once(tmp_path):
+    steps = np.arange(100)
+    fell = ((20 <= steps) & (steps < 60)) | (steps >= 80)  # down 0.8 s, up again, down to the end
+    hit = np.isin(steps, [10, 11, 12, 55, 56])  # each throw's ball touches the robot for a few steps
+    loop = DeployLoop(_export(tmp_path, "state", 0.0), _Scripted(hit.tolist(), fell.tolist()), realtime=False)
+    stats = loop.run(2.0, seeded_throws(2, seed=0), throw_times=[0.1, 1.0])
+    assert (stats.throws, stats.hits, stats.falls) == (2, 2, 2)
+    assert stats.summary().endswith("throws 2, hits 2, falls 2")
+
+
+def test_a_robot_lying_on_the_floor_fell_once(tmp_path):
+    """A zero action does not hold the G1 up: it tips over after about 1.5 s and stays down."""
+    backend = MujocoBackend()
+    loop = DeployLoop(_export(tmp_path, "state", 0.0), backend, realtime=False)
+    stats = loop.run(4.0, seeded_throws(1, seed=0), throw_times=[3.5])
+    assert backend.data.qpos[2] < EnvCfg().fall_height  # on the floor at the end
+    assert stats.falls == 1, stats.summary()
 
 
 def test_commanded_targets_are_the_policy_of_the_built_observation(tmp_path):

@@ -93,7 +93,8 @@ class RobotBackend(ABC):
         raise NotImplementedError(f"{self.name} has no gimbal")
 
     def events(self) -> dict[str, bool]:
-        """``{"hit": …, "fell": …}`` of the last step (``SIMULATED``)."""
+        """``{"hit": …, "fell": …}`` of the last step (``SIMULATED``): the ball touched the robot;
+        the robot is in the fall state (``rewards.fall_state``; the loop counts each fall once)."""
         raise NotImplementedError(f"{self.name} reports no hit or fall events")
 
     def throw(self, throws, k: int = 0) -> None:

@@ -1,7 +1,8 @@
 """The 50 Hz deploy loop: exported policy (+ optional walk policy) driving a ``RobotBackend``.
 
 Owns the fixed-rate loop and its timing (mean and worst step latency, deadline misses: a step that
-overruns the period does not send its late target, the last one is held and the miss counted),
+overruns the period does not send its late target, the last one is held and the miss counted; the
+clock is injectable), the count of a simulated robot's throws, hits and falls (each fall once),
 the observation of each policy (through ``ObservationBuilder``, from ``policy.json`` alone), the
 perception node between camera and policy, the walk ↔ dodge switch (``switch.ModeSwitch``: the
 same rules, tolerances and 0.5 s blend as the benchmark's deployment regime), the base pose from a
@@ -24,6 +25,7 @@ from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBack
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
 from pacman_rl.deploy.pose import ExternalPose, LegOdometry, PoseSource
+from pacman_rl.envs.rewards import fall_onset
 from pacman_rl.rotations import projected_gravity
 from pacman_rl.switch import WALK, ModeSwitch
 
@@ -50,7 +52,9 @@ class LoopStats:
     blend: list[float] = field(default_factory=list)
     throws: int = 0
     hits: int = 0
+    """Throws that touched the robot (a throw hits once, however long its contact lasts)."""
     falls: int = 0
+    """Falls, each counted once (``rewards.fall_onset``: a robot that stays down fell once)."""
     switches: int = 0
     """Walk ↔ dodge mode changes."""
 
@@ -80,11 +84,12 @@ class DeployLoop:
     """Drive ``backend`` with the dodge policy at ``policy`` (and a walk policy between throws).
 
     ``pose_source``: where the base is for the walk home; default: the backend's ground truth
-    (``BASE_POSE``) where it has one, else ``LegOdometry``.
+    (``BASE_POSE``) where it has one, else ``LegOdometry``. ``clock`` (s) times each step and
+    ``sleep`` fills the rest of its period; tests pass a fake pair.
     """
 
     def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None,
-                 pose_source: PoseSource | None = None):
+                 pose_source: PoseSource | None = None, clock=time.perf_counter, sleep=time.sleep):
         self.dodge = _Policy(policy)
         self.walk = _Policy(walk_policy) if walk_policy is not None else None
         self.backend = backend
@@ -95,6 +100,7 @@ class DeployLoop:
                              f"this one has {self.walk.meta.get('perception')!r}")
         self.dt = float(self.meta["control_dt"])
         self.realtime = realtime
+        self.clock, self.sleep = clock, sleep
         self.recorder = recorder
         caps = backend.capabilities
         self.camera = self.meta["perception"] in ("fixed_camera", "gimbal")
@@ -109,6 +115,8 @@ class DeployLoop:
         self.home_xy = np.zeros(2)
         self.home_yaw = 0.0
         self._started = False
+        self._fallen = np.zeros(1, dtype=bool)
+        self._throw_hit = False
         self.last_report = None
 
     @property
@@ -142,7 +150,7 @@ class DeployLoop:
     # ------------------------------------------------------------------ one tick
 
     def step(self) -> np.ndarray:
-        t0 = time.perf_counter()
+        t0 = self.clock()
         state = self.backend.read_state()
         caps = self.backend.capabilities
         ball = self.backend.ball_state() if BALL_STATE in caps else None
@@ -168,7 +176,7 @@ class DeployLoop:
             action = self.switch.mix(t(a_dodge), t(self.walk.act(walk_obs)))[0].double().numpy()
         self._started = True
         q_target = self._within_limits(self.dodge.default + self.dodge.scale * action)
-        latency = time.perf_counter() - t0
+        latency = self.clock() - t0
         late = self.realtime and latency > self.dt and self.last_target is not None
         sent = self.last_target if late else q_target  # a late target is dropped: hold the last one
         self.backend.send_targets(sent)
@@ -181,7 +189,7 @@ class DeployLoop:
             self.stats.switches += int(self.switch.mode[0]) != before
         self._account(latency, late, sent, obs, a_dodge, frame)
         if self.realtime and latency < self.dt:
-            time.sleep(self.dt - latency)
+            self.sleep(self.dt - latency)
         return sent
 
     def _within_limits(self, q_target: np.ndarray) -> np.ndarray:
@@ -201,8 +209,11 @@ class DeployLoop:
         st.blend.append(self.blend)
         if SIMULATED in self.backend.capabilities:
             ev = self.backend.events()
-            st.hits += ev["hit"]
-            st.falls += ev["fell"]
+            st.hits += ev["hit"] and not self._throw_hit
+            self._throw_hit |= ev["hit"]
+            fallen = np.array([ev["fell"]])
+            st.falls += int(fall_onset(fallen, self._fallen)[0])
+            self._fallen = fallen
         if self.recorder is not None:
             self.recorder(self, obs, target, frame)
 
@@ -218,6 +229,7 @@ class DeployLoop:
                     k, _ = pending.pop(0)
                     self.backend.throw(throws, k)
                     self.stats.throws += 1
+                    self._throw_hit = False
                 self.step()
         finally:
             self.shutdown()

@@ -1,5 +1,6 @@
 """The reward table of SPEC §7: one small pure function of tensors per row; and the fall test of
-SPEC §4 (``fall_state``), which the fall row, the terminations and the simulated deploy robot read.
+SPEC §4 (``fall_state``), which the fall row, the terminations and the simulated deploy robot read,
+with what counts as one fall (``fall_onset``).
 
 Each function returns an unweighted (N,) term; ``DodgeEnv`` multiplies it by its weight from
 ``RewardCfg`` and by the control step. The barrier rows (Link-CBF, Joint-CBF) live with the
@@ -91,3 +92,12 @@ def fall_state(pelvis_z: torch.Tensor, gravity_b: torch.Tensor, collapse_time: t
     # compare in control steps so that 0.3 s is 15 steps exactly, not a float rounding of it
     sustained = torch.round(collapse_time / dt) > round(cfg.collapse_time / dt)
     return tilted | (pelvis_z < cfg.fall_height) | sustained, collapse_time
+
+
+def fall_onset(fallen, was_fallen):
+    """One fall event per fall: the step the fall state rises (``fallen`` and not ``was_fallen``,
+    bool tensors or arrays of one shape). A robot lying on the floor has fallen once; it falls
+    again only after it is back up. The environment ends an episode at its fall and respawns the
+    robot, so each fall it reports is an onset (the benchmark counts those); the deploy loop's
+    robot stays down, so the loop counts onsets."""
+    return fallen & ~was_fallen

@@ -239,6 +239,7 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
         in_trial = phase == TRIAL
         hit_log[rows, k] |= in_trial & env.last_hit
         fall_log[rows, k] |= in_trial & env.last_fall
+        # a fall ends the world's episode (respawn), so each fall flag is one fall (rewards.fall_onset)
         recovery_falls += (~in_trial & (phase != DONE) & env.last_fall).long()
         # the switch sees the trial window as the live ball; it decides when to walk and when home
         st = env._state()
