@@ -6,7 +6,9 @@ One home for these facts: the training environment, the benchmark and the deploy
 them from here, so the robot builds exactly the observation the policy was trained on. This module
 must not import warp, mujoco_warp or mujoco — the robot's computer runs it beside the policy
 (a test imports the deploy side with those blocked). No ONNX. Files are written to a temporary
-name and renamed, so a reader never sees half a policy.
+name and renamed, so a reader never sees half a policy. The export is TorchScript: torch 2.13
+marks it deprecated in favour of ``torch.export``; it stays the format while rsl-rl exports the
+same way and policies already exported load as they are (the tests silence that one notice).
 """
 
 from __future__ import annotations
