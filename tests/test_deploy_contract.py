@@ -29,7 +29,9 @@ TINY = ["device=cpu", "env.num_envs=2", "train.num_steps_per_env=2", "train.max_
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory):
     """Trained-shape exports (512-256-128 actors, one tiny iteration) of a fixed-camera, a state, a
-    gimbal cell and the walk policy."""
+    gimbal cell and the walk policy. The networks start from torch's global generator: seeded here,
+    so the exports do not depend on which tests ran before."""
+    torch.manual_seed(0)
     out = tmp_path_factory.mktemp("exports")
     for name in ("link_cbf_fixedcam", "link_cbf_state", "link_cbf_gimbal", "walk"):
         train(f"{name}.yaml", TINY, run_dir=str(out / name))
