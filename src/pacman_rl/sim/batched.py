@@ -314,6 +314,9 @@ class BatchedSim:
     def _refresh(self) -> None:
         mjw.kinematics(self.model, self.data)
         mjw.com_pos(self.model, self.data)
+        # the head camera's pose (the renderer reads cam_xpos/cam_xmat): mjw.step leaves it at the
+        # last substep's start, and a written state (a reset) does not move it at all
+        mjw.camlight(self.model, self.data)
         mjw.com_vel(self.model, self.data)
 
     def run_graph(self, key: str, fn) -> None:
