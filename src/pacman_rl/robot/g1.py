@@ -96,6 +96,15 @@ def _suffix(joint: str) -> str:
     return name
 
 
+def mirror_name(name: str) -> str:
+    """The joint or body mirrored across the sagittal (x-z) plane: ``left_*`` <-> ``right_*``; names
+    on the plane (pelvis, waist, torso, the gimbal) are their own mirror."""
+    for side, other in (("left_", "right_"), ("right_", "left_")):
+        if name.startswith(side):
+            return other + name.removeprefix(side)
+    return name
+
+
 def motor_group(joint: str) -> MotorGroup:
     """The motor group that drives ``joint`` (a name of ``JOINT_NAMES``)."""
     suffix = _suffix(joint)
