@@ -196,7 +196,7 @@ def _shadow(a: DodgeEnv, b: DodgeEnv, reset: torch.Tensor) -> TensorDict:
     b.launcher.in_flight.copy_(a.launcher.in_flight)
     b.sim.forward()
     b.perception.update(reset, b.launcher.in_flight)
-    b._obs = b._observations(reset)
+    b._obs = b.observations.build(b._state(), reset)
     return b._obs
 
 
@@ -204,18 +204,18 @@ def _shadow(a: DodgeEnv, b: DodgeEnv, reset: torch.Tensor) -> TensorDict:
 def test_observation_of_the_mirrored_world_is_the_mirrored_observation(mode):
     """Env a plays random actions against a thrown ball; after every step env b is put in the
     mirror image of a's world (``_shadow``). b's observation of its world must equal the mirror of
-    a's observation: every group (actor with its full history and depth stack, critic, teacher,
+    a's observation: every group (actor with its full history and depth stack, privileged, teacher,
     AMP), up to float32 kinematics, the MJCF's ~1e-5 m asymmetry and, for depth, render precision."""
     cfg = cpu_config(2, f"env.perception={mode}", "env.camera.randomize=false", "env.home.fraction=0",
                      "env.throws.standing_fraction=0")
     a, b = DodgeEnv(cfg, amp_features=True), DodgeEnv(cfg, amp_features=True)
     a.terminate_on_hit = False
     for env in (a, b):
-        env.teacher_obs = True
+        env.observations.teacher = True
     gen = torch.Generator().manual_seed(0)
     every = torch.ones(2, dtype=torch.bool)
     a.commands.copy_(torch.randn(2, 3, generator=gen))
-    a._obs = a._observations(every)
+    a._obs = a.observations.build(a._state(), every)
     obs_b = _shadow(a, b, every)
     throws = seeded_throws(2, seed=3)
     throws.launch_pos[:] = torch.tensor([[2.5, 0.6, 1.3], [2.2, -0.4, 1.6]])
@@ -233,10 +233,10 @@ def test_observation_of_the_mirrored_world_is_the_mirrored_observation(mode):
         cam = a.sim.index.camera  # the renderer's camera pose follows the written state
         assert torch.allclose(b.sim.cam_xpos[:, cam], a.sim.cam_xpos[:, cam] * M, atol=1e-4)
         expect = mirror_observations(a, obs_a)
-        assert set(obs_b.keys()) == {"actor", "critic", "teacher", "amp"}
+        assert set(obs_b.keys()) == {"actor", "privileged", "teacher", "amp"}
         for key in obs_b.keys():
             diff = (obs_b[key] - expect[key]).abs()
-            if mode in ("fixed_camera", "gimbal") and key in ("actor", "critic"):
+            if mode in ("fixed_camera", "gimbal") and key == "actor":
                 s = a.layout["depth"]
                 depth = diff[:, s.start : s.stop]
                 depth_errors.append(depth.max().item())
@@ -248,7 +248,7 @@ def test_observation_of_the_mirrored_world_is_the_mirrored_observation(mode):
     print(f"{mode}: max |obs(mirrored world) − mirror(obs)| " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items())
           + (f"; depth max {max(depth_errors):.1e}, {depth_pixels} entries > 1e-3, ball seen in {visible} frames"
              if depth_errors else ""))
-    for key, err in errors.items():  # measured: actor and teacher exact, critic and AMP 2e-5 (the arm links)
+    for key, err in errors.items():  # measured: actor and teacher exact, privileged and AMP 2e-5 (the arm links)
         assert err < 1e-4, (key, err)
     if depth_errors:
         assert visible > 10  # the comparison covered frames with the ball in view
@@ -265,7 +265,8 @@ def test_symmetrised_policy_is_equivariant(stub_envs, mode):
     torch.manual_seed(0)
     dims = {k: t.dim for k, t in symmetry_tables(env).groups.items()}
     pi = torch.nn.Sequential(torch.nn.Linear(dims["actor"], 64), torch.nn.ELU(), torch.nn.Linear(64, g1.NUM_JOINTS))
-    value = torch.nn.Sequential(torch.nn.Linear(dims["critic"], 64), torch.nn.ELU(), torch.nn.Linear(64, 1))
+    value = torch.nn.Sequential(torch.nn.Linear(dims["actor"] + dims["privileged"], 64), torch.nn.ELU(),
+                                torch.nn.Linear(64, 1))
     n = 8
 
     def pi_sym(obs):
@@ -275,11 +276,11 @@ def test_symmetrised_policy_is_equivariant(stub_envs, mode):
 
     def v_sym(obs):
         both, _ = data_augmentation(env=env, obs=obs)
-        v = value(both["critic"])
+        v = value(torch.cat([both["actor"], both["privileged"]], dim=-1))  # the critic's inputs
         return 0.5 * (v[:n] + v[n:])
 
     with torch.no_grad():
-        obs = _random_obs(env, gen, n).select("actor", "critic")
+        obs = _random_obs(env, gen, n).select("actor", "privileged")
         mirrored = mirror_observations(env, obs)
         assert torch.allclose(pi_sym(mirrored), mirror_actions(pi_sym(obs)), atol=1e-6)
         assert torch.allclose(v_sym(mirrored), v_sym(obs), atol=1e-6)
@@ -312,4 +313,4 @@ def test_data_augmentation_contract(stub_envs):
     batch = SimpleNamespace(observations=obs, actions=actions, old_actions_log_prob=torch.zeros(5, 1),
                             values=torch.zeros(5, 1), advantages=torch.zeros(5, 1), returns=torch.zeros(5, 1))
     sym.augment_batch(batch, 5)
-    assert torch.equal(batch.observations["critic"], obs_aug["critic"]) and batch.returns.shape == (10, 1)
+    assert torch.equal(batch.observations["privileged"], obs_aug["privileged"]) and batch.returns.shape == (10, 1)

@@ -7,7 +7,7 @@ probability β that decays linearly from 1 to 0 over ``mix_iterations`` updates)
 labels every visited state (MSE on the mean action). The environment provides the ``teacher``
 observation group — the state oracle's actor observation of the same worlds — next to the
 student's ``actor`` group; rewards are computed and logged as in RL, and the student is exported
-like any policy. ``pacman-train`` uses this when ``train.teacher`` names a teacher.
+like any policy. ``pacman-train`` uses this when ``train.distill.teacher`` names a teacher.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def resolve_teacher(path: str | Path) -> Path:
     for candidate in (p, p / "export", p.parent if p.suffix == ".pt" else None):
         if candidate is not None and (candidate / "policy.pt").is_file() and (candidate / "policy.json").is_file():
             return candidate
-    raise FileNotFoundError(f"train.teacher: no exported policy (policy.pt + policy.json) at {path} "
+    raise FileNotFoundError(f"train.distill.teacher: no exported policy (policy.pt + policy.json) at {path} "
                             "or in its export/ folder")
 
 
@@ -50,7 +50,7 @@ class TeacherPolicy(nn.Module):
         self.module, self.meta = load_policy(resolve_teacher(path) / "policy.pt")
         size = sum(obs[g].shape[-1] for g in self.groups)
         if self.meta.get("obs_dim") != size:
-            raise ValueError(f"train.teacher {path}: the policy takes {self.meta.get('obs_dim')} inputs, "
+            raise ValueError(f"train.distill.teacher {path}: the policy takes {self.meta.get('obs_dim')} inputs, "
                              f"the '{'+'.join(self.groups)}' observation has {size}")
         for p in self.module.parameters():
             p.requires_grad_(False)

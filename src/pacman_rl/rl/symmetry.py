@@ -2,7 +2,7 @@
 
 Owns the mirror maps of the sagittal-plane reflection M = diag(1, −1, 1) (world y → −y): the joint
 permutation and signs, derived from the MJCF's joint axes, and one (index, sign) table per
-observation group, built once per env from its layouts (``contract.actor_layout``, the critic's
+observation group, built once per env from its layouts (``contract.actor_layout``, the
 privileged terms, the AMP features). Mirroring a batch is then one gather and one sign flip per
 group — no Python loop over samples, so it runs inside the learner's (possibly captured) update on
 16k-row GPU batches. This module reads the env's layouts and model; it must not step the
@@ -65,7 +65,7 @@ PRIVILEGED_TERMS: tuple[tuple[str, tuple[float, ...], bool], ...] = (
     ("link_lin_vel_b", POLAR, True),
     ("link_ang_vel_b", AXIAL, True),
 )
-"""The critic's privileged part after the actor inputs, in order (``DodgeEnv._privileged``):
+"""The ``privileged`` group, in order (``envs.observations.Observations.privileged``):
 (name, component signs, one entry per link of ``robot_bodies[1:]``)."""
 
 
@@ -192,15 +192,13 @@ def _proprio_blocks(table: GroupMirror, layout: dict[str, Slot], joint_perm, joi
             table.add(s.start, s.frames, joint_perm, (1.0,), joint_sign)
 
 
-def actor_mirror(layout: dict[str, Slot], joint_perm, joint_sign, name: str = "actor",
-                 dim: int | None = None) -> GroupMirror:
-    """The mirror of an actor vector of ``layout`` (``contract.actor_layout``, any perception mode);
-    ``dim`` > the layout's end leaves the entries after it to be added (the critic's)."""
+def actor_mirror(layout: dict[str, Slot], joint_perm, joint_sign, name: str = "actor") -> GroupMirror:
+    """The mirror of an actor vector of ``layout`` (``contract.actor_layout``, any perception mode)."""
     known = {n for n, _ in (*PROPRIO_TERMS, GIMBAL_TERM, *ORACLE_TERMS)} | {DEPTH_SLOT}
     unknown = set(layout) - known
     if unknown:
         raise ValueError(f"symmetry: actor layout terms {sorted(unknown)} have no mirror rule")
-    table = GroupMirror(dim or max(s.stop for s in layout.values()), name)
+    table = GroupMirror(max(s.stop for s in layout.values()), name)
     _proprio_blocks(table, layout, joint_perm, joint_sign)
     for term, _ in ORACLE_TERMS:
         if term in layout:
@@ -240,12 +238,11 @@ class SymmetryTables:
         actor = actor_mirror(env.layout, perm, sign).check()
         links = np.asarray(index.robot_bodies[1:])  # the critic's links: robot bodies but the pelvis
         link_perm = body_mirror(model, links)
-        privileged = sum(len(signs) * (len(links) if per_link else 1) for _, signs, per_link in PRIVILEGED_TERMS)
-        critic = actor_mirror(env.layout, perm, sign, "critic", dim=actor.dim + privileged)
-        at = actor.dim
+        dim = sum(len(signs) * (len(links) if per_link else 1) for _, signs, per_link in PRIVILEGED_TERMS)
+        privileged, at = GroupMirror(dim, "privileged"), 0
         for _, signs, per_link in PRIVILEGED_TERMS:
-            at = critic.add(at, 1, link_perm if per_link else [0], signs)
-        self.groups: dict[str, GroupMirror] = {"actor": actor, "critic": critic.check(), "amp": amp_mirror()}
+            at = privileged.add(at, 1, link_perm if per_link else [0], signs)
+        self.groups: dict[str, GroupMirror] = {"actor": actor, "privileged": privileged.check(), "amp": amp_mirror()}
         teacher = actor_layout(env_cfg.history, "state")
         self.groups["teacher"] = actor_mirror(teacher, perm, sign, "teacher").check()
         self.actions = joint_table(perm, sign)
