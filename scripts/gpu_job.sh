@@ -30,6 +30,9 @@ if command -v nvidia-cuda-mps-control >/dev/null 2>&1; then
   fi
 fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | sed 's/^/GPU: /'
+# the GPU's memory in use every 10 s, all processes together (the peak goes in the note)
+nvidia-smi --query-gpu=timestamp,memory.used --format=csv,noheader -l 10 > "$out/gpu_memory.csv" 2>/dev/null &
+mem_pid=$!
 
 names=(); declare -A pid cfg sets src
 while read -r name config rest; do
@@ -85,4 +88,7 @@ for n in "${names[@]}"; do
     --regime reset --device "${EVAL_DEVICE:-cuda}" --out "$runs/$n/eval" 2>&1 | tail -1 | sed "s/^/eval $n: /"
 done
 pack
+kill "$mem_pid" 2>/dev/null
+peak=$(awk -F', ' '{ gsub(/ MiB/, "", $2); if ($2 > m) m = $2 } END { print m + 0 }' "$out/gpu_memory.csv" 2>/dev/null)
+echo "peak GPU memory in use (nvidia-smi, every 10 s): ${peak:-?} MiB"
 echo "job done after $(( $(date +%s) - started )) s"

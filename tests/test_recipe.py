@@ -21,7 +21,7 @@ from pacman_rl.envs.perception import FRAME_H, FRAME_W, clutter_frames, normaliz
 from pacman_rl.robot import g1
 
 TINY = ["device=cpu", "train.actor_hidden_dims=[32,32]", "train.critic_hidden_dims=[32,32]",
-        "train.amp.hidden_dims=[32,32]", "train.amp.pairs_per_env=4", "train.save_interval=1"]
+        "train.amp.hidden_dims=[32,32]", "train.amp.pairs_per_step=1", "train.save_interval=1"]
 
 
 def _zero(env):
@@ -82,10 +82,11 @@ def test_discriminator_size_weight_decay_and_pairs_per_iteration():
     from pacman_rl.rl.amp import AMPDiscriminator
     from pacman_rl.rl.train import amp_config
 
-    full = amp_config(load_config("link_cbf_state.yaml"), 199, 8192)
+    full = amp_config(load_config("link_cbf_state.yaml"), 199, 8192, 24)
     assert full["hidden_dims"] == [1024, 512, 256] and full["weight_decay"] == [1e-3, 1e-2]
     assert full["pairs_per_iteration"] >= 40_000  # at 8192 worlds (the release: ~49 k)
-    small = amp_config(load_config("link_cbf_state.yaml"), 199, 1024)
+    small = amp_config(load_config("link_cbf_state.yaml"), 199, 1024, 24)
+    assert amp_config(load_config("link_cbf_state.yaml"), 199, 8192, 4)["pairs_per_iteration"] * 6 == 49152
     assert small["pairs_per_iteration"] * 8 == full["pairs_per_iteration"]  # scales with the worlds
     disc = AMPDiscriminator(398, full["hidden_dims"])
     trunk, head = disc.parameter_groups(full["weight_decay"])

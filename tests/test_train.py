@@ -17,7 +17,7 @@ from pacman_rl.contract import load_policy
 from pacman_rl.rl.train import train
 
 TINY = ["device=cpu", "env.num_envs=8", "train.ppo.num_steps_per_env=4", "train.save_interval=1",
-        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp.pairs_per_env=8",
+        "train.actor_hidden_dims=[64,32]", "train.critic_hidden_dims=[64,32]", "train.amp.pairs_per_step=2",
         "train.amp.hidden_dims=[64,32]"]
 
 

@@ -473,9 +473,11 @@ class AMPCfg:
     """Gradient penalty on expert samples."""
     replay_size: int = 200000
     """PPO: policy (s, s') pairs kept for the discriminator (SAC samples them from its replay)."""
-    pairs_per_env: int = 6
+    pairs_per_step: float = 0.25
     """Policy pairs (and as many expert pairs) the discriminator trains on per iteration, per
-    world: 49 152 at 8192 worlds, the release's ~49 k."""
+    world and collected control step: 6 per world in a 24-step PPO iteration, 49 152 at 8192
+    worlds (the release's ~49 k); a 4-step SAC iteration trains it on a sixth of that, so the
+    discriminator sees the same pairs per collected step under either learner."""
     num_batches: int = 4
     """Discriminator steps per iteration (the pairs split into this many batches)."""
     max_grad_norm: float = 1.0
@@ -550,7 +552,8 @@ MOVED_KEYS = {
     "train.distill_epochs": "train.distill.epochs",
     "train.distill_learning_rate": "train.distill.learning_rate",
     **{f"train.amp_{k}": f"train.amp.{k}" for k in ("task_share", "learning_rate", "hidden_dims", "weight_decay",
-                                                     "grad_penalty", "replay_size", "pairs_per_env", "num_batches")},
+                                                     "grad_penalty", "replay_size", "num_batches")},
+    "train.amp_pairs_per_env": "train.amp.pairs_per_step (pairs_per_env / 24)",
 }
 """Keys of the flat ``train`` section before the learners got their own sections (rsl-rl 6.1):
 an old key stops with one line naming its new place."""
@@ -760,7 +763,7 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("train.save_interval", t.save_interval >= 1, at_least_1),
         ("train.max_minutes", t.max_minutes >= 0, "must be ≥ 0 (0: no limit)"),
         ("train.amp.task_share", 0 <= t.amp.task_share <= 1, unit),
-        ("train.amp.pairs_per_env", t.amp.pairs_per_env >= 1, at_least_1),
+        ("train.amp.pairs_per_step", t.amp.pairs_per_step > 0, positive),
         ("train.amp.num_batches", t.amp.num_batches >= 1, at_least_1),
         ("train.ppo.min_action_std", t.ppo.min_action_std > 0, positive),
         ("train.sac.updates_per_step", t.sac.updates_per_step >= 1, at_least_1),

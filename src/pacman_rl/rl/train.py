@@ -48,15 +48,15 @@ def _model(cfg: Config, dims, **extra) -> dict:
             **extra}
 
 
-def amp_config(cfg: Config, obs_dim: int, num_envs: int) -> dict:
+def amp_config(cfg: Config, obs_dim: int, num_envs: int, num_steps: int) -> dict:
     """The ``amp_cfg`` argument of the AMP learners (``rl/amp.py``) for ``obs_dim`` features per
-    state and ``num_envs`` worlds."""
+    state, ``num_envs`` worlds and iterations of ``num_steps`` control steps."""
     a = cfg.train.amp
     return {"obs_dim": obs_dim, "motion_dir": cfg.env.motion_dir or None, "task_share": a.task_share,
             "style_weight": cfg.env.rewards.amp_style, "hidden_dims": list(a.hidden_dims),
             "weight_decay": list(a.weight_decay), "learning_rate": a.learning_rate, "grad_penalty": a.grad_penalty,
             "max_grad_norm": a.max_grad_norm, "replay_size": a.replay_size,
-            "pairs_per_iteration": a.pairs_per_env * num_envs, "num_batches": a.num_batches}
+            "pairs_per_iteration": max(1, round(a.pairs_per_step * num_envs * num_steps)), "num_batches": a.num_batches}
 
 
 def _ppo(cfg: Config, env) -> dict:
@@ -67,7 +67,7 @@ def _ppo(cfg: Config, env) -> dict:
                  "learning_rate": p.learning_rate, "max_grad_norm": p.max_grad_norm, "desired_kl": p.desired_kl,
                  "schedule": "adaptive"}
     if env.amp:
-        algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs)
+        algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs, cfg.train.num_steps_per_env)
     actor = _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
         "class_name": "GaussianDistribution", "init_std": p.init_noise_std, "std_range": [p.min_action_std, 1e6]})
     return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},  # asymmetric actor-critic
@@ -111,7 +111,7 @@ def _sac(cfg: Config, env) -> dict:
         algorithm["symmetry_cfg"] = {"data_augmentation_func": "pacman_rl.rl.symmetry:data_augmentation",
                                      "use_data_augmentation": True}
     if env.amp:
-        algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs)
+        algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs, cfg.train.num_steps_per_env)
     return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},
             "algorithm": algorithm, "actor": actor, "critic": critic}
 
@@ -696,6 +696,8 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
             cfg.env.num_envs = CPU_WORLDS
             note += f" with {CPU_WORLDS} worlds instead of the config's (set env.num_envs to choose)"
     cfg = _device_for_rank(cfg)
+    if device_name == "cuda":  # TF32 tensor cores for the learners' float32 matrix products
+        torch.set_float32_matmul_precision("high")
     hardware = torch.cuda.get_device_name() if device_name == "cuda" else "CPU"
     print(f"pacman-train {config}: {cfg.train.learner.upper()} on {device_name} ({hardware}, "
           f"{torch.get_num_threads()} torch threads), {cfg.env.num_envs} worlds, run directory {out}", flush=True)
@@ -732,6 +734,9 @@ def train(config: str, overrides: list[str], run_dir: str | None = None, resume:
                      else "no checkpoint was written yet")
             print(f"abandoned iteration {runner.iterations_done + 1} (not saved); {saved}", flush=True)
             raise SystemExit(130) from None
+    if device.startswith("cuda"):
+        print(f"peak GPU memory of the torch allocator: {torch.cuda.max_memory_allocated() / 2**30:.1f} GiB "
+              "(warp's own buffers not counted)", flush=True)
     if stop.signal is not None:
         print(f"stopped after iteration {runner.iterations_done}; resume with: pacman-train "
               f"--config {config} --run-dir {out} --resume {out / 'latest.pt'}", flush=True)
