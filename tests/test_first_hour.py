@@ -292,3 +292,23 @@ def test_eval_without_a_policy_says_it_evaluates_the_statue(capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].startswith("no --policy: evaluating the statue floor") and "--policy PATH/policy.pt" in lines[0]
     assert re.match(r"success [01]/1 = ", lines[-1]), lines[-1]
+
+
+def test_torch_threads_follow_the_free_cores_unless_the_user_sets_them(monkeypatch):
+    """Torch's threads: the usable cores less those other processes keep busy, at least one; an
+    OMP_NUM_THREADS the user set is left as it is (torch's one thread per core made a busy 2-core
+    machine 3-5× slower per iteration, README "Measured speed")."""
+    from pacman_rl import cli
+
+    assert [cli.free_cores(2, busy) for busy in (0.0, 0.6, 1.4, 1.9, 7.0)] == [2, 1, 1, 1, 1]
+    assert cli.free_cores(16, 3.2) == 13
+    chosen = []
+    monkeypatch.setattr(torch, "set_num_threads", chosen.append)
+    monkeypatch.setattr(cli, "busy_cores", lambda: 1.0)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    cli._set_threads()
+    assert chosen == [max(1, min(len(os.sched_getaffinity(0)), round(len(os.sched_getaffinity(0)) - 1.0)))]
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    cli._set_threads()
+    assert len(chosen) == 1  # the user's choice stands

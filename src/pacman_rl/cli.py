@@ -28,10 +28,52 @@ def _run(fn, args) -> None:
     from pacman_rl.sim.scene import AssetError
 
     _quiet(getattr(args, "verbose", False))
+    _set_threads()
     try:
         fn(args)
     except (ConfigError, AssetError, FileNotFoundError, FileExistsError, NotImplementedError, ValueError) as err:
         _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
+
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Where a user sets torch's CPU threads himself; then ``_set_threads`` leaves them alone."""
+
+
+def busy_cores(seconds: float = 0.25) -> float:
+    """Cores kept busy by other processes right now: the machine's CPU use over ``seconds``
+    (``/proc/stat``), else the 1-minute load average."""
+    import os
+    import time
+
+    def sample():
+        with open("/proc/stat") as f:
+            values = [int(v) for v in f.readline().split()[1:]]
+        return sum(values), values[3] + values[4]  # total, idle + iowait
+
+    try:
+        (t0, i0), _, (t1, i1) = sample(), time.sleep(seconds), sample()
+        return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1))
+    except (OSError, ValueError, IndexError):
+        return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+
+
+def free_cores(cores: int, busy: float) -> int:
+    """Torch threads for ``cores`` usable cores of which ``busy`` are taken by others (≥ 1)."""
+    return max(1, min(cores, round(cores - busy)))
+
+
+def _set_threads() -> None:
+    """Torch's CPU threads to suit the machine: the cores this process may use, less those other
+    processes keep busy (torch's default of one thread per core makes a busy 2-core machine 3-5×
+    slower: README "Measured speed"), unless ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` say."""
+    import os
+
+    import torch
+
+    if any(v in os.environ for v in THREAD_VARIABLES):
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    torch.set_num_threads(free_cores(cores, busy_cores()))
 
 
 def _quiet(verbose: bool) -> None:
