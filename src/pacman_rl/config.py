@@ -158,6 +158,81 @@ class PerceptionCfg:
 
 
 @dataclass
+class EstimatorCfg:
+    """The ball-state estimator (``estimator.py``): the ball's centre from masked depth, a Kalman
+    filter on a ballistic model, track start and loss. One set of parameters for the benchmark's
+    batched env and for the deploy loop (N = 1). Depths in m, times in control frames unless said."""
+
+    ball_radius: float = 0.1
+    """Nominal ball radius used to place the centre behind the visible surface, m. The middle of
+    the throws' U[0.075, 0.125]: at most 2.5 cm off along the ray (1.4 cm RMS). Not estimated from
+    the mask: at 64 × 36 a ball at 2–3 m covers 2–4 pixels across, which pins its radius only to
+    about ± 30 %, worse than the nominal value."""
+    near: float = 0.1
+    """Pixels with a planar depth below this read as no return (``normalize_depth``'s rule), m."""
+    far: float = 5.0
+    """Pixels at or beyond this planar depth are not ball (the masked image's empty value), m."""
+    outlier_gate: float = 0.25
+    """A mask pixel whose range along its ray differs from the median range by more than this is an
+    outlier (a flying pixel, a mask bleeding onto the background), m. A sphere's visible surface
+    spans at most its radius in range; the depth jitter adds a few cm."""
+    min_pixels: int = 2
+    """Inlier pixels needed for a measurement (fewer: this frame measures nothing)."""
+    depth_offset: float = 0.15
+    """Measurement noise: half-width of the coherent planar-depth offset, uniform, one per frame
+    (``PerceptionCfg.depth_offset``, SPEC §7): variance offset² / 3 along the optical axis, m."""
+    depth_jitter: float = 0.03
+    """Measurement noise: per-pixel Gaussian depth noise (``PerceptionCfg.depth_jitter``), m; it
+    averages over the inlier pixels."""
+    bearing_noise: float = 0.5
+    """Measurement noise across the ray: standard deviation of the centre's bearing, in pixels of
+    the input image. One frame's error is 0.15–0.3 px (the silhouette's pixel sampling, ragged
+    dropout, edge flicker) but it is correlated from frame to frame (a slow ball keeps its
+    sampling pattern); 0.5 px makes the filter's covariance consistent with its errors (NEES ≈ 6
+    on the test parabola, tests/test_estimator.py)."""
+    accel_noise: float = 0.5
+    """Process noise: white acceleration of standard deviation this, m/s², on each axis (what the
+    ballistic model leaves out: drag when ``drag`` is 0, spin, a brush against the robot)."""
+    init_vel_std: float = 10.0
+    """Standard deviation of the velocity at track start, m/s (a throw's speed is 4–15 m/s)."""
+    gravity: float = 9.81
+    """Gravitational acceleration, m/s² (the simulator's)."""
+    drag: float = 0.0
+    """Quadratic air drag a = −k‖v‖v, k in 1/m; 0 (off) matches the simulator, which has no air.
+    A 0.136 kg foam ball of radius 0.1 m has k = ½ ρ C_d A / m ≈ 0.065 1/m."""
+    floor_height: float = 0.0
+    """Height of the floor in the world frame the camera pose is given in, m."""
+    restitution: float = 0.1
+    """Floor bounce: vertical speed kept (sign flipped). The simulator's foam ball barely bounces
+    (≈ 0.06 measured) and then rolls."""
+    bounce_friction: float = 0.6
+    """Floor bounce: horizontal speed kept (the simulator's ball keeps ≈ 0.58 and rolls on)."""
+    bounce_vel_std: float = 1.0
+    """Floor bounce: velocity standard deviation added at the bounce (the model of the bounce is
+    rough, so the filter re-learns the velocity from the next frames), m/s."""
+    bounce_min_speed: float = 0.5
+    """A predicted crossing of the floor faster than this is a bounce; slower, the ball rolls, m/s."""
+    gate: float = 4.0
+    """Gating distance: a measurement farther than this many standard deviations (Mahalanobis, of
+    the innovation) from the prediction is not used; σ."""
+    min_frames: int = 3
+    """A track is valid after this many accepted measurements (track start)."""
+    max_missed: int = 5
+    """A track is dropped after this many frames in a row without an accepted measurement (track
+    loss; the prediction coasts and stays valid meanwhile)."""
+    max_rejected: int = 3
+    """After this many gated-out measurements in a row the track restarts from the measurement (the
+    ball changed course: a hit, an unmodelled bounce)."""
+    supersample: int = 4
+    """Benchmark env: the estimator's input is the head camera rendered at 16k × 9k (k = this), one
+    ray per pixel, before any pooling (64 × 36, the deploy MuJoCo robot's camera)."""
+    input_noise: bool = True
+    """Benchmark env: corrupt the estimator's input with the training's depth noise (the knobs of
+    ``env.camera``: ball and pixel dropout, depth offset and jitter, edge flicker), also where the
+    evaluation turns the policy camera's randomisation off."""
+
+
+@dataclass
 class BarrierCfg:
     """Link-CBF and Joint-CBF parameters (SPEC §6)."""
 

@@ -1,0 +1,363 @@
+"""The ball's state from the robot's own camera: a batched ball-state estimator from masked depth.
+
+Owns, for N worlds at once (the benchmark's env) or N = 1 (the deploy loop), the same code:
+
+- the head camera's pinhole model (``pixel_rays``: one ray through each pixel centre, as MuJoCo's
+  renderer and the deploy MuJoCo robot cast them; ``CameraModel``);
+- the measurement (``measure_ball``): the ball's 3-D centre from the pixels of a masked depth
+  image at camera resolution (before any pooling). Depth is *planar* (along the optical axis, as
+  ``envs/perception.py`` and ``deploy/mujoco_backend.py`` define it), so each pixel's range along
+  its ray is depth / cos(angle to the axis). Pixels whose range is far from the median are
+  outliers. The centre's bearing is the solid-angle-weighted mean of the inlier rays (the axis of
+  the ball's silhouette cone); its distance follows from each inlier pixel whose ray hits the nominal
+  sphere on that bearing, by exact ray–sphere geometry with the nominal radius (the surface is nearer than the centre),
+  and the median of those is taken. The measurement covariance follows the depth noise model of SPEC §7: a coherent
+  per-frame depth offset and per-pixel jitter along the ray, the bearing's pixel noise across it;
+- the filter (``BallEstimator``): a Kalman filter on a ballistic model (gravity, optional
+  quadratic drag) with a floor bounce, Mahalanobis gating, track start (valid after
+  ``min_frames`` accepted frames), loss (after ``max_missed`` frames without one) and restart
+  (after ``max_rejected`` gated-out measurements in a row);
+- the output (``BallEstimate``): position, velocity, their covariance and the validity flag in
+  the world frame, and ``in_frame`` to express it relative to a moving frame (the pelvis, its
+  heading frame).
+
+Every step is torch work on (N, …) tensors: no Python loop over worlds, no host sync (no
+``.item()``, no branching on tensor values), so it runs inside the env's step on CUDA. The camera
+pose comes from the caller (the simulator in the env; IMU attitude, joint kinematics and the pose
+source on the robot: ``deploy/ball_source.py``). This module must not import warp, mujoco_warp or
+mujoco — the robot's computer runs it beside the policy — and knows nothing of policies, throws
+or rewards.
+
+Frames: ``_w`` world (z up), ``_c`` camera (MuJoCo's: x right, y up, looking along −z).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from pacman_rl.config import EstimatorCfg
+
+# ---------------------------------------------------------------------------- the camera
+
+
+class CameraModel(NamedTuple):
+    """A pinhole camera of square pixels, principal point at the image centre (MuJoCo's)."""
+
+    width: int
+    height: int
+    fovy: float
+    """Vertical field of view, degrees."""
+
+    @property
+    def focal(self) -> float:
+        """Focal length in pixels: (H / 2) / tan(fovy / 2), the same for both axes."""
+        return 0.5 * self.height / math.tan(math.radians(self.fovy) / 2)
+
+
+def pixel_rays(camera: CameraModel, device="cpu", dtype=torch.float32) -> torch.Tensor:
+    """(H·W, 3) unit rays through the pixel centres, camera frame, row-major from the top-left.
+
+    Pixel (u, v) (column, row) looks along ((u + ½ − W/2) / f, −(v + ½ − H/2) / f, −1), normalised:
+    what ``mujoco_warp``'s renderer and ``MujocoBackend.camera`` cast.
+    """
+    f = camera.focal
+    cols = (torch.arange(camera.width, dtype=torch.float64) + 0.5 - camera.width / 2) / f
+    rows = -(torch.arange(camera.height, dtype=torch.float64) + 0.5 - camera.height / 2) / f
+    y, x = torch.meshgrid(rows, cols, indexing="ij")
+    rays = torch.stack([x, y, -torch.ones_like(x)], dim=-1).reshape(-1, 3)
+    return (rays / rays.norm(dim=-1, keepdim=True)).to(device=device, dtype=dtype)
+
+
+def project(point_c: torch.Tensor, camera: CameraModel) -> torch.Tensor:
+    """(…, 3) camera-frame points → (…, 2) pixel coordinates (u, v), continuous (centre of the
+    top-left pixel at (0.5, 0.5))."""
+    f = camera.focal
+    z = -point_c[..., 2]
+    return torch.stack([camera.width / 2 + f * point_c[..., 0] / z, camera.height / 2 - f * point_c[..., 1] / z], -1)
+
+
+# ---------------------------------------------------------------------------- the measurement
+
+
+class Measurement(NamedTuple):
+    """The ball's centre seen in one frame, camera frame."""
+
+    pos_c: torch.Tensor
+    """(N, 3) centre, m."""
+    cov_c: torch.Tensor
+    """(N, 3, 3) its covariance, m²."""
+    present: torch.Tensor
+    """(N,) bool: enough inlier pixels for a measurement (else ``pos_c`` is meaningless)."""
+    pixels: torch.Tensor
+    """(N,) long: inlier pixels used."""
+
+
+def _masked_median(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """(N, P) values, (N, P) bool → (N,) lower median of the kept values (inf where none)."""
+    ordered = torch.where(keep, values, torch.full_like(values, math.inf)).sort(dim=-1).values
+    k = ((keep.sum(-1) - 1).clamp(min=0) // 2).unsqueeze(-1)
+    return ordered.gather(-1, k).squeeze(-1)
+
+
+def measure_ball(depth: torch.Tensor, rays_c: torch.Tensor, camera: CameraModel, cfg: EstimatorCfg) -> Measurement:
+    """The ball's centre from a masked planar-depth image (N, H, W), m: ball pixels hold their
+    depth, every other pixel reads ≥ ``cfg.far`` (or inf, NaN, ≤ ``cfg.near``: no return).
+
+    ``rays_c`` (H·W, 3) from ``pixel_rays(camera)``. The centre lies at distance D along the bearing
+    b; a pixel of ray u at angle φ to b whose surface point is at range ρ gives
+    D = ρ cos φ + sqrt(r² − ρ² sin² φ) (the far root: the centre is behind the surface). The
+    median of those over the inlier pixels is the measured D.
+    """
+    n = depth.shape[0]
+    d = depth.reshape(n, -1)  # (N, P)
+    cos_axis = -rays_c[:, 2]  # (P,) cosine of each ray to the optical axis
+    seen = torch.isfinite(d) & (d > cfg.near) & (d < cfg.far)
+    rng = torch.where(seen, d, torch.zeros_like(d)) / cos_axis  # (N, P) range along each ray
+    median_rng = _masked_median(rng, seen)
+    inlier = seen & ((rng - median_rng.unsqueeze(-1)).abs() <= cfg.outlier_gate)
+    count = inlier.sum(-1)  # (N,)
+    present = count >= cfg.min_pixels
+
+    # bearing: pixels sample the image plane evenly; weighting each ray by its pixel's solid angle
+    # (∝ cos³ of its angle to the axis) makes the mean ray the axis of the silhouette cone
+    weight = inlier.to(rays_c.dtype) * cos_axis.pow(3)  # (N, P)
+    bearing = weight @ rays_c  # (N, 3)
+    bearing = bearing / bearing.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    bearing = torch.where(present.unsqueeze(-1), bearing, torch.zeros_like(bearing) + rays_c.new_tensor([0, 0, -1.0]))
+
+    cos_phi = (bearing @ rays_c.T).clamp(-1.0, 1.0)  # (N, P)
+    sin2_phi = 1.0 - cos_phi.square()
+    r = cfg.ball_radius
+    disc = r * r - rng.square() * sin2_phi  # < 0: the ray misses the nominal sphere on the bearing
+    centre_dist = rng * cos_phi + disc.clamp_min(0.0).sqrt()
+    # rays that miss it (edge flicker outside the silhouette, the rim of a ball larger than
+    # nominal) would pull the median towards the surface: use the rays that hit it, if any
+    on_sphere = inlier & (disc >= 0)
+    use = torch.where((on_sphere.sum(-1) > 0).unsqueeze(-1), on_sphere, inlier)
+    dist = _masked_median(centre_dist, use)
+    dist = torch.where(present, dist, torch.ones_like(dist))
+    pos_c = dist.unsqueeze(-1) * bearing
+
+    # covariance: along the ray the depth noise (coherent offset + averaged jitter), stretched from
+    # planar depth to range; across it the bearing noise at this distance
+    cos_b = (-bearing[:, 2]).clamp_min(0.1)
+    var_depth = cfg.depth_offset**2 / 3.0 + cfg.depth_jitter**2 / count.clamp_min(1).to(d.dtype)
+    var_along = var_depth / cos_b.square()
+    var_across = (dist * cfg.bearing_noise / camera.focal).square()
+    outer = bearing.unsqueeze(-1) * bearing.unsqueeze(-2)  # (N, 3, 3)
+    eye = torch.eye(3, dtype=d.dtype, device=d.device)
+    cov_c = var_across.view(-1, 1, 1) * (eye - outer) + var_along.view(-1, 1, 1) * outer
+    return Measurement(pos_c, cov_c, present, count)
+
+
+# ---------------------------------------------------------------------------- the estimate
+
+
+class BallEstimate(NamedTuple):
+    """The filter's ball state after a frame, world frame."""
+
+    pos_w: torch.Tensor
+    """(N, 3) ball centre, m."""
+    vel_w: torch.Tensor
+    """(N, 3) ball velocity, m/s."""
+    cov_w: torch.Tensor
+    """(N, 6, 6) covariance of (position, velocity)."""
+    valid: torch.Tensor
+    """(N,) bool: a started track (``min_frames`` accepted) that is not lost."""
+    measured: torch.Tensor
+    """(N,) bool: this frame's measurement was accepted into the track."""
+
+
+def in_frame(est: BallEstimate, origin_w: torch.Tensor, rot_w: torch.Tensor, origin_vel_w: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The estimate relative to a moving frame: origin (N, 3), orientation ``rot_w`` (N, 3, 3)
+    (frame → world), origin velocity (N, 3). Returns (pos (N, 3), vel (N, 3), cov (N, 6, 6)) in that
+    frame; the velocity is relative to the origin's (as the state oracle's), not a rotating-frame
+    derivative."""
+    rot_t = rot_w.transpose(-1, -2)
+    pos = (rot_t @ (est.pos_w - origin_w).unsqueeze(-1)).squeeze(-1)
+    vel = (rot_t @ (est.vel_w - origin_vel_w).unsqueeze(-1)).squeeze(-1)
+    zero = torch.zeros_like(rot_t)
+    block = torch.cat([torch.cat([rot_t, zero], -1), torch.cat([zero, rot_t], -1)], -2)  # (N, 6, 6)
+    return pos, vel, block @ est.cov_w @ block.transpose(-1, -2)
+
+
+def yaw_rotation(yaw: torch.Tensor) -> torch.Tensor:
+    """(N,) heading → (N, 3, 3) rotation of the heading frame (heading → world)."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).reshape(*yaw.shape, 3, 3)
+
+
+# ---------------------------------------------------------------------------- the filter
+
+
+class BallEstimator:
+    """Kalman filter of N balls from N cameras' masked depth, one ``update`` per frame.
+
+    State per world: x = (p, v) world frame, covariance P (6 × 6), and the track's counters
+    (accepted frames, frames without a measurement, gated-out measurements in a row). Prediction:
+    p ← p + v Δt + ½ a Δt², v ← v + a Δt with a = g (− k‖v‖v with drag; linearised for P),
+    process noise of a white acceleration; then the floor: a predicted centre below
+    ``floor_height + ball_radius`` is reflected (a bounce: vertical speed × −restitution,
+    horizontal × bounce_friction, velocity covariance inflated) or, when slow, rests on it.
+    Update: the measured centre (world frame) with its covariance, gated by Mahalanobis distance.
+    """
+
+    def __init__(self, num_worlds: int, camera: CameraModel, dt: float, cfg: EstimatorCfg | None = None,
+                 device="cpu", dtype=torch.float32):
+        self.cfg = cfg or EstimatorCfg()
+        self.camera = camera
+        self.dt = dt
+        self.num_worlds = num_worlds
+        f = dict(device=device, dtype=dtype)
+        self.rays_c = pixel_rays(camera, device, dtype)  # (H·W, 3)
+        self.gravity_w = torch.tensor([0.0, 0.0, -self.cfg.gravity], **f)
+        self.x = torch.zeros(num_worlds, 6, **f)
+        """(N, 6) position and velocity, world frame."""
+        self.P = torch.eye(6, **f).repeat(num_worlds, 1, 1)
+        """(N, 6, 6) covariance."""
+        self.active = torch.zeros(num_worlds, dtype=torch.bool, device=device)
+        """(N,) a track exists (started, not lost)."""
+        self.age = torch.zeros(num_worlds, dtype=torch.long, device=device)
+        """(N,) accepted measurements since the track started."""
+        self.missed = torch.zeros_like(self.age)
+        """(N,) frames in a row without an accepted measurement."""
+        self.rejected = torch.zeros_like(self.age)
+        """(N,) gated-out measurements in a row."""
+        self.measurement: Measurement | None = None
+        """The last frame's measurement (camera frame), for recordings and tests."""
+        self.meas_pos_w = torch.zeros(num_worlds, 3, **f)
+        """(N, 3) the last frame's measured centre, world frame (meaningless where not present)."""
+        self._eye6 = torch.eye(6, **f)
+        self._estimate = self._pack(torch.zeros_like(self.active))
+
+    # ------------------------------------------------------------------ bookkeeping
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Forget the track in the worlds of ``mask`` (N,) bool (all where None)."""
+        if mask is None:
+            mask = torch.ones_like(self.active)
+        self.active.masked_fill_(mask, False)
+        for counter in (self.age, self.missed, self.rejected):
+            counter.masked_fill_(mask, 0)
+        self._estimate = self._pack(self._estimate.measured & ~mask)
+
+    @property
+    def estimate(self) -> BallEstimate:
+        """The latest estimate (after the last ``update``)."""
+        return self._estimate
+
+    def _pack(self, measured: torch.Tensor) -> BallEstimate:
+        valid = self.active & (self.age >= self.cfg.min_frames)
+        return BallEstimate(self.x[:, :3].clone(), self.x[:, 3:].clone(), self.P.clone(), valid, measured)
+
+    # ------------------------------------------------------------------ model
+
+    def _process_noise(self, dt: float) -> torch.Tensor:
+        q = self.cfg.accel_noise**2
+        e = torch.eye(3, dtype=self.x.dtype, device=self.x.device)
+        top = torch.cat([e * (dt**4 / 4), e * (dt**3 / 2)], -1)
+        bottom = torch.cat([e * (dt**3 / 2), e * dt**2], -1)
+        return q * torch.cat([top, bottom], -2)  # (6, 6)
+
+    def _predict(self, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x, P) one frame ahead, floor included."""
+        cfg = self.cfg
+        p, v = self.x[:, :3], self.x[:, 3:]
+        e = torch.eye(3, dtype=p.dtype, device=p.device).expand(p.shape[0], 3, 3)
+        acc = self.gravity_w.expand_as(v)
+        dacc_dv = torch.zeros_like(e)
+        if cfg.drag > 0:
+            speed = v.norm(dim=-1, keepdim=True)
+            acc = acc - cfg.drag * speed * v
+            unit = v / speed.clamp_min(1e-6)
+            dacc_dv = -cfg.drag * (speed.unsqueeze(-1) * e + speed.unsqueeze(-1) * unit.unsqueeze(-1) * unit.unsqueeze(-2))
+        p_new = p + v * dt + 0.5 * acc * dt * dt
+        v_new = v + acc * dt
+        F = torch.cat([torch.cat([e + 0.5 * dt * dt * dacc_dv, e * dt + 0.5 * dt * dt * dacc_dv], -1),
+                       torch.cat([dt * dacc_dv, e + dt * dacc_dv], -1)], -2)  # (N, 6, 6)
+        P = F @ self.P @ F.transpose(-1, -2) + self._process_noise(dt)
+
+        # the floor: a crossing fast enough is a bounce (reflected), a slow one rests on the floor
+        floor = cfg.floor_height + cfg.ball_radius
+        below = p_new[:, 2] < floor
+        bounce = below & (v_new[:, 2] < -cfg.bounce_min_speed)
+        z = torch.where(bounce, 2 * floor - p_new[:, 2], torch.where(below, torch.full_like(p_new[:, 2], floor), p_new[:, 2]))
+        vz = torch.where(bounce, -cfg.restitution * v_new[:, 2], torch.where(below, v_new[:, 2].clamp_min(0.0), v_new[:, 2]))
+        keep_xy = torch.where(bounce, torch.full_like(vz, cfg.bounce_friction), torch.ones_like(vz))
+        p_new = torch.cat([p_new[:, :2], z.unsqueeze(-1)], -1)
+        v_new = torch.cat([v_new[:, :2] * keep_xy.unsqueeze(-1), vz.unsqueeze(-1)], -1)
+        # the bounce's map of the state is diagonal: (1, 1, −1, f, f, −e); its covariance follows,
+        # with the velocity's inflated for what the bounce model gets wrong
+        one = torch.ones_like(vz)
+        jac = torch.stack([one, one, torch.where(bounce, -one, one), keep_xy, keep_xy,
+                           torch.where(bounce, -cfg.restitution * one, one)], -1)  # (N, 6)
+        P = jac.unsqueeze(-1) * P * jac.unsqueeze(-2)
+        inflate = torch.cat([torch.zeros_like(p_new), torch.full_like(v_new, cfg.bounce_vel_std**2)], -1)
+        P = P + torch.diag_embed(inflate * bounce.unsqueeze(-1).to(P.dtype))
+        return torch.cat([p_new, v_new], -1), P
+
+    # ------------------------------------------------------------------ one frame
+
+    def update(self, depth: torch.Tensor, cam_pos_w: torch.Tensor, cam_rot_w: torch.Tensor,
+               dt: float | None = None) -> BallEstimate:
+        """Advance one frame: predict by ``dt`` (default: the constructor's), measure the ball in
+        ``depth`` (N, H, W) masked planar depth, m, seen from the camera at ``cam_pos_w`` (N, 3) with
+        orientation ``cam_rot_w`` (N, 3, 3) (camera → world, columns the camera's x, y, z axes in
+        the world: MuJoCo's ``cam_xmat``), update, and return the estimate."""
+        cfg = self.cfg
+        dt = self.dt if dt is None else dt
+        depth = depth.to(self.x.dtype)
+        meas = measure_ball(depth, self.rays_c, self.camera, cfg)
+        self.measurement = meas
+        z_w = cam_pos_w + (cam_rot_w @ meas.pos_c.unsqueeze(-1)).squeeze(-1)  # (N, 3)
+        R_w = cam_rot_w @ meas.cov_c @ cam_rot_w.transpose(-1, -2)  # (N, 3, 3)
+        self.meas_pos_w = z_w
+
+        x_pred, P_pred = self._predict(dt)
+        active = self.active
+        x_pred = torch.where(active.unsqueeze(-1), x_pred, self.x)
+        P_pred = torch.where(active.view(-1, 1, 1), P_pred, self.P)
+
+        # innovation and gate
+        innov = z_w - x_pred[:, :3]  # (N, 3)
+        S = P_pred[:, :3, :3] + R_w
+        S_inv, _ = torch.linalg.inv_ex(S)  # no error check: no host sync
+        mahal2 = (innov.unsqueeze(-2) @ S_inv @ innov.unsqueeze(-1)).reshape(-1)
+        accept = active & meas.present & (mahal2 <= cfg.gate**2)
+        K = P_pred[:, :, :3] @ S_inv  # (N, 6, 3)
+        x_upd = x_pred + (K @ innov.unsqueeze(-1)).squeeze(-1)
+        IKH = self._eye6 - torch.cat([K, torch.zeros_like(K)], -1)  # I − K H with H = [I 0]
+        P_upd = IKH @ P_pred @ IKH.transpose(-1, -2) + K @ R_w @ K.transpose(-1, -2)  # Joseph form
+
+        # track logic: start where there is none, restart after max_rejected gated-out measurements
+        gated_out = active & meas.present & ~accept
+        rejected = torch.where(gated_out, self.rejected + 1, torch.zeros_like(self.rejected))
+        start = meas.present & (~active | (rejected >= cfg.max_rejected))
+        x0 = torch.cat([z_w, torch.zeros_like(z_w)], -1)
+        P0 = torch.zeros_like(self.P)
+        P0[:, :3, :3] = R_w
+        P0[:, 3:, 3:] = torch.eye(3, dtype=P0.dtype, device=P0.device) * cfg.init_vel_std**2
+
+        x = torch.where(accept.unsqueeze(-1), x_upd, x_pred)
+        P = torch.where(accept.view(-1, 1, 1), P_upd, P_pred)
+        x = torch.where(start.unsqueeze(-1), x0, x)
+        P = torch.where(start.view(-1, 1, 1), P0, P)
+        P = 0.5 * (P + P.transpose(-1, -2))
+
+        took = accept | start
+        age = torch.where(start, torch.ones_like(self.age), self.age + accept.long())
+        missed = torch.where(took, torch.zeros_like(self.missed), self.missed + 1)
+        alive = (active | start) & (missed <= cfg.max_missed)
+        self.x.copy_(x)
+        self.P.copy_(P)
+        self.active.copy_(alive)
+        self.age.copy_(torch.where(alive, age, torch.zeros_like(age)))
+        self.missed.copy_(torch.where(alive, missed, torch.zeros_like(missed)))
+        self.rejected.copy_(torch.where(start, torch.zeros_like(rejected), rejected))
+        self._estimate = self._pack(took)
+        return self._estimate
