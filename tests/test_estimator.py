@@ -155,6 +155,27 @@ def test_outlier_pixels_are_rejected():
     assert (ungated.pos_c - clean.pos_c).norm(dim=-1).max() > 0.1
 
 
+def test_a_ball_cut_by_the_image_edge_weighs_little():
+    """A ball partly out of view (its pixels reach the edge) is measured, but with ``cut_noise``
+    added across the ray: its visible part's axis is off the centre."""
+    cfg = EstimatorCfg()
+    rays = pixel_rays(CAMERA, dtype=torch.float64)
+    edge = rays.reshape(CAMERA.height, CAMERA.width, 3)[18, 0]  # the middle row's left-most ray
+    centres = torch.stack([2.0 * rays.reshape(CAMERA.height, CAMERA.width, 3)[18, 20], 2.0 * edge])
+    depth = render_sphere(centres, torch.full((2,), cfg.ball_radius, dtype=torch.float64))
+    assert touches_border(depth).tolist() == [False, True]
+    meas = measure_ball(depth, rays, CAMERA, cfg)
+    assert meas.present.all()
+    bearing = meas.pos_c / meas.pos_c.norm(dim=-1, keepdim=True)
+    perp = torch.linalg.cross(bearing, torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64).expand(2, 3))
+    perp = perp / perp.norm(dim=-1, keepdim=True)
+    across = (perp.unsqueeze(-2) @ meas.cov_c @ perp.unsqueeze(-1)).reshape(-1)
+    from_bearing = (meas.pos_c.norm(dim=-1) * cfg.bearing_noise / CAMERA.focal).square()
+    assert torch.allclose(across, from_bearing + torch.tensor([0.0, cfg.cut_noise**2], dtype=torch.float64))
+    bias = (meas.pos_c[1] - centres[1]).norm()
+    assert 0.02 < float(bias) < 2 * cfg.cut_noise  # biased, by less than the noise it is given
+
+
 def test_nothing_to_measure_in_an_empty_or_far_frame():
     depth = torch.full((3, CAMERA.height, CAMERA.width), FAR, dtype=torch.float64)
     depth[1] = torch.inf

@@ -123,6 +123,9 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--jobs", type=int, default=1, help="--grid: entries evaluated at once (worker processes)")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
+    ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
+                    help="what a state policy's ball terms and the +filter read: the simulator's truth, or the "
+                         "estimate from the head camera's noisy masked depth (estimator.py)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
@@ -131,7 +134,7 @@ def eval_main(argv=None) -> None:
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
-                     regimes=regimes, rounds=args.rounds, jobs=args.jobs)
+                     regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
 
@@ -142,7 +145,7 @@ def eval_main(argv=None) -> None:
                   "PATH/policy.pt to evaluate a trained policy", flush=True)
         result = evaluate(args.policy or "statue", args.throws, args.seed, args.regime or "reset", args.device,
                           args.num_envs, args.out, args.perception, args.barrier_filter, args.walk_policy,
-                          args.rounds, args.record, args.record_throws)
+                          args.rounds, args.record, args.record_throws, args.ball_source)
         print(result.summary())
 
     _run(run, ap.parse_args(argv))
@@ -161,7 +164,11 @@ def play_main(argv=None) -> None:
     ap.add_argument("--dry-run", action="store_true",
                     help="unitree backend: pack and validate every command, send nothing; a simulated G1 "
                          "(CPU MuJoCo) stands in for the robot and its head camera")
-    ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun log of targets, depth, mode, gates")
+    ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
+                    help="a state policy's ball: the backend's ball state (simulator truth, an external tracker) or "
+                         "the estimate from the backend's depth camera and ball mask (estimator.py)")
+    ap.add_argument("--record", default=None, metavar="OUT.rrd",
+                    help="rerun log of targets, depth, mode, gates (and the true and estimated ball)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
@@ -192,7 +199,8 @@ def play_main(argv=None) -> None:
             from pacman_rl.viz.record import LoopRecorder
 
             recorder = LoopRecorder(args.record)
-        loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder)
+        loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder,
+                          ball_source=args.ball_source)
         times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary())

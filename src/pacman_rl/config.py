@@ -176,6 +176,11 @@ class EstimatorCfg:
     """A mask pixel whose range along its ray differs from the median range by more than this is an
     outlier (a flying pixel, a mask bleeding onto the background), m. A sphere's visible surface
     spans at most its radius in range; the depth jitter adds a few cm."""
+    cut_noise: float = 0.1
+    """Added across the ray to the measurement noise of a ball whose pixels reach the image's edge
+    (partly out of view: the visible part's axis is off the centre by up to a radius), standard
+    deviation, m. Such frames still start a track (a ball enters the view at its edge) but weigh
+    little once it runs."""
     min_pixels: int = 2
     """Inlier pixels needed for a measurement (fewer: this frame measures nothing)."""
     depth_offset: float = 0.15
@@ -217,9 +222,10 @@ class EstimatorCfg:
     the innovation) from the prediction is not used; σ."""
     min_frames: int = 3
     """A track is valid after this many accepted measurements (track start)."""
-    max_missed: int = 5
+    max_missed: int = 10
     """A track is dropped after this many frames in a row without an accepted measurement (track
-    loss; the prediction coasts and stays valid meanwhile)."""
+    loss; the prediction coasts and stays valid meanwhile). 0.2 s at 50 Hz: a frontal throw leaves
+    the head camera's view (below or beside it) for its last ≈ 0.15 s before it reaches the robot."""
     max_rejected: int = 3
     """After this many gated-out measurements in a row the track restarts from the measurement (the
     ball changed course: a hit, an unmodelled bounce)."""
@@ -389,7 +395,15 @@ class EnvCfg:
             "joint_cbf_filter": "train joint_cbf, evaluate it with pacman-eval --barrier-filter"}})
     """Barrier mode: none; link_cbf (Link-CBF reward); joint_cbf (Joint-CBF shaping, the policy's
     target is executed); joint_cbf_filter (EVALUATION ONLY: executes the Joint-CBF projection
-    q + v*·Δt of the policy's target, computed from the ground-truth ball state)."""
+    q + v*·Δt of the policy's target, computed from the ball state of ``ball_source``)."""
+    ball_source: Literal["truth", "estimator"] = "truth"
+    """What the state-oracle observation and the Joint-CBF projection read of the ball: the
+    simulator's ground truth (training, the paper's protocol), or ``estimator``: the estimate of
+    ``estimator.py`` from the env's own head camera (``env.estimator``: its supersampled masked
+    depth with the training's depth noise), as the robot would have it; where it has no valid
+    track the oracle sees the parked ball and the projection is off. The critic and the rewards
+    keep the truth."""
+    estimator: EstimatorCfg = field(default_factory=EstimatorCfg)
     history: int = 4
     """Frames of proprioceptive history (term-major)."""
     base_height_target: float = 0.76
@@ -829,6 +843,24 @@ def _check_ranges(cfg: Config, source_of) -> None:
          "must be a non-empty list of offsets ≥ 0"),
         ("env.camera.clutter_fraction", 0 <= env.camera.clutter_fraction <= 1, unit),
         ("env.camera.clutter_size", env.camera.clutter_size[0] >= 1, "must be a pair of sizes ≥ 1"),
+        ("env.estimator.supersample", env.estimator.supersample >= 1, at_least_1),
+        ("env.estimator.far", env.estimator.far > env.estimator.near > 0.0, "must be > env.estimator.near > 0"),
+        ("env.estimator.ball_radius", env.estimator.ball_radius > 0, positive),
+        ("env.estimator.outlier_gate", env.estimator.outlier_gate > 0, positive),
+        ("env.estimator.min_pixels", env.estimator.min_pixels >= 1, at_least_1),
+        ("env.estimator.bearing_noise", env.estimator.bearing_noise > 0, positive),
+        ("env.estimator.depth_offset", env.estimator.depth_offset >= 0 and env.estimator.depth_jitter >= 0
+         and env.estimator.depth_offset + env.estimator.depth_jitter > 0,
+         "must be ≥ 0, as must depth_jitter, and not both 0 (the measurement needs a variance)"),
+        ("env.estimator.accel_noise", env.estimator.accel_noise > 0, positive),
+        ("env.estimator.init_vel_std", env.estimator.init_vel_std > 0, positive),
+        ("env.estimator.drag", env.estimator.drag >= 0, "must be ≥ 0 (0: off)"),
+        ("env.estimator.restitution", 0 <= env.estimator.restitution <= 1, unit),
+        ("env.estimator.bounce_friction", 0 <= env.estimator.bounce_friction <= 1, unit),
+        ("env.estimator.gate", env.estimator.gate > 0, positive),
+        ("env.estimator.min_frames", env.estimator.min_frames >= 1, at_least_1),
+        ("env.estimator.max_missed", env.estimator.max_missed >= 0, "must be ≥ 0"),
+        ("env.estimator.max_rejected", env.estimator.max_rejected >= 1, at_least_1),
         ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
         ("env.reference_init", 0 <= env.reference_init <= 1, unit),
         ("train.max_iterations", t.max_iterations >= 1, at_least_1),

@@ -119,6 +119,9 @@ def measure_ball(depth: torch.Tensor, rays_c: torch.Tensor, camera: CameraModel,
     median_rng = _masked_median(rng, seen)
     inlier = seen & ((rng - median_rng.unsqueeze(-1)).abs() <= cfg.outlier_gate)
     count = inlier.sum(-1)  # (N,)
+    # a silhouette cut by the image's edge has its centre off the visible pixels' axis
+    grid = inlier.view(n, camera.height, camera.width)
+    cut = grid[:, 0].any(-1) | grid[:, -1].any(-1) | grid[:, :, 0].any(-1) | grid[:, :, -1].any(-1)
     present = count >= cfg.min_pixels
 
     # bearing: pixels sample the image plane evenly; weighting each ray by its pixel's solid angle
@@ -142,11 +145,12 @@ def measure_ball(depth: torch.Tensor, rays_c: torch.Tensor, camera: CameraModel,
     pos_c = dist.unsqueeze(-1) * bearing
 
     # covariance: along the ray the depth noise (coherent offset + averaged jitter), stretched from
-    # planar depth to range; across it the bearing noise at this distance
+    # planar depth to range; across it the bearing noise at this distance, and for a cut silhouette
+    # the bias of its visible part
     cos_b = (-bearing[:, 2]).clamp_min(0.1)
     var_depth = cfg.depth_offset**2 / 3.0 + cfg.depth_jitter**2 / count.clamp_min(1).to(d.dtype)
     var_along = var_depth / cos_b.square()
-    var_across = (dist * cfg.bearing_noise / camera.focal).square()
+    var_across = (dist * cfg.bearing_noise / camera.focal).square() + cut.to(d.dtype) * cfg.cut_noise**2
     outer = bearing.unsqueeze(-1) * bearing.unsqueeze(-2)  # (N, 3, 3)
     eye = torch.eye(3, dtype=d.dtype, device=d.device)
     cov_c = var_across.view(-1, 1, 1) * (eye - outer) + var_along.view(-1, 1, 1) * outer

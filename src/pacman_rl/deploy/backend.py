@@ -120,11 +120,19 @@ class RobotBackend(ABC):
         self.close()
 
 
-def policy_needs(meta: dict) -> dict[str, str]:
-    """Capability → why the policy of ``policy.json`` ``meta`` needs it."""
+BALL_SOURCES = ("truth", "estimator")
+"""Where a state-oracle policy's ball comes from: the backend's ``ball_state`` (a simulator's truth,
+an external tracker), or ``estimator``: the backend's camera through ``estimator.py``."""
+
+
+def policy_needs(meta: dict, ball_source: str = "truth") -> dict[str, str]:
+    """Capability → why the policy of ``policy.json`` ``meta`` needs it, its ball read from
+    ``ball_source``."""
     perception = meta.get("perception", "state")
     needs = {}
-    if perception == "state":
+    if perception == "state" and ball_source == "estimator":
+        needs[DEPTH_CAMERA] = "a state-oracle policy with --ball-source estimator needs a depth camera with a ball mask"
+    elif perception == "state":
         needs[BALL_STATE] = "a state-oracle policy needs a ball-state source"
     if perception in ("fixed_camera", "gimbal"):
         needs[DEPTH_CAMERA] = f"a {perception} policy needs a depth camera with a ball mask"
@@ -134,14 +142,18 @@ def policy_needs(meta: dict) -> dict[str, str]:
 
 
 HOW_TO_SERVE = {
-    BALL_STATE: "use a camera policy, or give the backend an external ball tracker (ball_source)",
+    BALL_STATE: "use --ball-source estimator (the head camera's depth and ball mask through estimator.py), "
+                "a camera policy, or give the backend an external ball tracker (ball_source)",
     DEPTH_CAMERA: "give the backend a depth camera with a ball mask (camera)",
     GIMBAL: "use a fixed-camera policy (the G1's head camera has no gimbal)",
 }
 
 
-def check_capabilities(meta: dict, backend: RobotBackend) -> None:
-    """One line naming what ``backend`` lacks to serve the policy of ``meta``, and how to fix it."""
-    for capability, why in policy_needs(meta).items():
+def check_capabilities(meta: dict, backend: RobotBackend, ball_source: str = "truth") -> None:
+    """One line naming what ``backend`` lacks to serve the policy of ``meta`` (its ball read from
+    ``ball_source``), and how to fix it."""
+    if ball_source not in BALL_SOURCES:
+        raise ValueError(f"ball source {ball_source!r}: expected one of {', '.join(BALL_SOURCES)}")
+    for capability, why in policy_needs(meta, ball_source).items():
         if capability not in backend.capabilities:
             raise ValueError(f"{why} on {backend.name}: {HOW_TO_SERVE[capability]}")

@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from pacman_rl.config import EstimatorCfg
 from pacman_rl.contract import check_policy, load_policy
+from pacman_rl.deploy.ball_source import EstimatorBallSource
 from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBackend, RobotState, check_capabilities
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
@@ -89,12 +91,13 @@ class DeployLoop:
     """
 
     def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None,
-                 pose_source: PoseSource | None = None, clock=time.perf_counter, sleep=time.sleep):
+                 pose_source: PoseSource | None = None, clock=time.perf_counter, sleep=time.sleep,
+                 ball_source: str = "truth", estimator_cfg: EstimatorCfg | None = None):
         self.dodge = _Policy(policy)
         self.walk = _Policy(walk_policy) if walk_policy is not None else None
         self.backend = backend
         self.meta = self.dodge.meta
-        check_capabilities(self.meta, backend)
+        check_capabilities(self.meta, backend, ball_source)
         if self.walk is not None and self.walk.meta.get("perception") != "none":
             raise ValueError(f"--walk-policy: a walk policy has perception 'none', "
                              f"this one has {self.walk.meta.get('perception')!r}")
@@ -107,6 +110,15 @@ class DeployLoop:
         self.node = PerceptionNode(self.meta["depth"]) if self.camera else None
         if self.node is not None:
             self.node.warm_up(backend.camera()[0].shape)
+        self.ball_source = ball_source
+        if ball_source == "estimator" and self.meta["perception"] != "state":
+            raise ValueError(f"--ball-source estimator feeds a state-oracle policy's ball terms: this "
+                             f"{self.meta['perception']} policy reads none")
+        self.estimator: EstimatorBallSource | None = None
+        """The ball from the backend's camera (``ball_source="estimator"``, a state policy)."""
+        if ball_source == "estimator" and self.meta["perception"] == "state":
+            self.estimator = EstimatorBallSource(backend.camera, float(self.meta["depth"]["fovy"]), self.dt,
+                                                 estimator_cfg, where=backend.name)
         self.pose = pose_source or (ExternalPose(backend.base_pose) if BASE_POSE in caps else LegOdometry())
         self.switch = ModeSwitch(1, self.dt)
         self.stats = LoopStats()
@@ -140,10 +152,10 @@ class DeployLoop:
             terms["ball_pos_h"], terms["ball_vel_h"] = ball.pos_h, ball.vel_h
         return terms
 
-    def _depth_frame(self, stamp: float):
+    def _depth_frame(self, image, stamp: float):
         if not self.camera:
             return None
-        depth, mask = self.backend.camera()
+        depth, mask = image
         frame, self.last_report = self.node.process(depth, mask, stamp, now=stamp)
         return frame
 
@@ -153,15 +165,21 @@ class DeployLoop:
         t0 = self.clock()
         state = self.backend.read_state()
         caps = self.backend.capabilities
-        ball = self.backend.ball_state() if BALL_STATE in caps else None
-        frame = self._depth_frame(state.stamp)
+        image = self.backend.camera() if (self.camera or self.estimator is not None) else None
+        frame = self._depth_frame(image, state.stamp)
         walking = self.walk is not None
-        if walking:
+        if walking or self.estimator is not None:
             if not self._started:
                 self.pose.reset(state)
             xy, yaw = self.pose.update(state)
             if not self._started:
                 self.home_xy, self.home_yaw = xy.copy(), yaw
+                if self.estimator is not None:
+                    self.estimator.reset(xy)
+        if self.estimator is not None:
+            ball = self.estimator.update(state, xy, image)
+        else:
+            ball = self.backend.ball_state() if BALL_STATE in caps else None
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
         obs = build(self._terms(state, np.zeros(3), self.dodge, ball), frame)
         a_dodge = self.dodge.act(obs)

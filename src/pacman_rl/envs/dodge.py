@@ -24,6 +24,7 @@ from pacman_rl.config import Config
 from pacman_rl.envs import rewards as R
 from pacman_rl.envs.rewards import fall_state
 from pacman_rl.envs import barriers as B
+from pacman_rl.envs.ball_source import BallSource
 from pacman_rl.envs.launcher import Launcher, launch_state
 from pacman_rl.contract import actor_layout
 from pacman_rl.envs.observations import Observations
@@ -88,6 +89,9 @@ class DodgeEnv(VecEnv):
                              f"scene's compiled ball radius {self.sim.ball_radius[0].item():.3f} m")
         self.launcher = Launcher(env.throws, self.num_envs, self.device, self.gen, self.dt)
         self.perception = Perception(env, cfg.sim, self.sim, self.gen)
+        self.ball_source = BallSource(cfg, self.sim)
+        """What the state-oracle observation and the Joint-CBF projection read of the ball
+        (``env.ball_source``: the truth, or the estimate from the env's own camera)."""
 
         dev, n, ix = self.device, self.num_envs, self.sim.index
         f32 = dict(device=dev, dtype=torch.float32)
@@ -246,7 +250,7 @@ class DodgeEnv(VecEnv):
         self._reset(everyone)
         self.sim.forward()
         self._update_commands(everyone)
-        self.perception.update(everyone, self.launcher.in_flight)
+        self._perceive(everyone)
         self._obs = self.observations.build(self._state(), everyone)
         return self.get_observations()
 
@@ -328,12 +332,12 @@ class DodgeEnv(VecEnv):
         if self.final_obs:  # the terminal observation first, then the reset worlds' first
             nobody = torch.zeros_like(done)
             self._update_commands(nobody)
-            self.perception.update(nobody, self.launcher.in_flight)
+            self._perceive(nobody)
             final = self.observations.build(self._state(), nobody)
             self._reset(done)
             sim.forward()
             self._update_commands(done, tick=False)
-            self.perception.update(done, self.launcher.in_flight, advance=False)
+            self._perceive(done, advance=False)
             self._obs = self.observations.build(self._state(), done, advance=False)
             extras["final_obs"] = final.apply(lambda f, o: torch.where(nan.view(-1, *[1] * (f.dim() - 1)), o, f),
                                               self._obs)  # a NaN world bootstraps from its reset
@@ -341,7 +345,7 @@ class DodgeEnv(VecEnv):
             self._reset(done)
             sim.forward()
             self._update_commands(done)
-            self.perception.update(done, self.launcher.in_flight)
+            self._perceive(done)
             self._obs = self.observations.build(self._state(), done)
         return self._obs, reward, done, extras
 
@@ -408,12 +412,27 @@ class DodgeEnv(VecEnv):
                              st["ball_pos_w"] - st["pelvis_pos_w"], sensing_range)
         return pos, vel, gate
 
+    def _perceive(self, reset: torch.Tensor, advance: bool = True) -> None:
+        """After the step's state is final: the policy's perception and the ball source (see
+        ``Perception.update`` for ``reset`` and ``advance``)."""
+        self.perception.update(reset, self.launcher.in_flight, advance=advance)
+        self.ball_source.update(reset, advance=advance)
+
+    def seen_ball(self, st: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(pos_w, vel_w, live, radius) of the ball as the oracle and the projection read it
+        (``env.ball_source``); where an estimate has no track: the parked ball, at rest, not live."""
+        park_w = self._park_qpos(self.home_xy, torch.full_like(self.sim.ball_radius, self.cfg.env.estimator.ball_radius))
+        return self.ball_source.ball(st, self.launcher.in_flight, park_w[:, :3])
+
     def _joint_cbf(self, q_target: torch.Tensor) -> B.JointCBF:
-        """The Joint-CBF of the state the policy acted on, for its target ``q_target`` (N, 29)."""
+        """The Joint-CBF of the state the policy acted on, for its target ``q_target`` (N, 29),
+        with the ball of ``env.ball_source``."""
         st, bc = self._state(), self.cfg.env.barriers
-        pos, vel, gate = self._threat(st, self.launcher.in_flight, bc.sensing_range)
+        ball_pos_w, ball_vel_w, live, radius = self.seen_ball(st)
+        st = dict(st, ball_pos_w=ball_pos_w, ball_vel_w=ball_vel_w)
+        pos, vel, gate = self._threat(st, live, bc.sensing_range)
         return B.joint_cbf(self.link_table, self._frames, pos, vel, st["ball_pos_w"], st["ball_vel_w"],
-                           self.sim.ball_radius, gate, st["joint_pos"], q_target, self.dt,
+                           radius, gate, st["joint_pos"], q_target, self.dt,
                            alpha=bc.joint_alpha, d_buf=bc.buffer, delta_max=bc.urgency_max,
                            t_alert=bc.urgency_time, d_safe=bc.safe_distance)
 

@@ -4,8 +4,9 @@ Owns the proprioceptive history (term-major, SPEC §5), the sensor-noise model o
 the groups a learner reads (TensorDict keys):
 
 - ``actor``: 4-frame proprioceptive history, term-major, then the perception part (state oracle:
-  ball position and velocity relative to the pelvis in the heading frame; camera: the stacked
-  masked depth frames that ``Perception`` keeps);
+  ball position and velocity relative to the pelvis in the heading frame, of the ball that
+  ``env.ball_source`` gives: the truth or the estimate; camera: the stacked masked depth frames
+  that ``Perception`` keeps);
 - ``privileged``: what only the critic sees (ground-truth ball, base velocity, every link's pose
   and velocity in the pelvis frame); the critic reads ``actor`` + ``privileged``;
 - ``amp`` (with AMP): the body features of the current state (``motions.features``);
@@ -90,7 +91,12 @@ class Observations:
         proprio = self.history.reshape(n, -1)[:, self._perm]
         ball_pos_h = rotate_yaw_inverse(st["ball_pos_w"] - st["pelvis_pos_w"], st["yaw"])
         ball_vel_h = rotate_yaw_inverse(st["ball_vel_w"] - st["base_lin_vel_w"], st["yaw"])
-        groups = {"actor": torch.cat([proprio, env.perception.observation(ball_pos_h, ball_vel_h)], dim=-1),
+        seen_pos_h, seen_vel_h = ball_pos_h, ball_vel_h  # the oracle's ball: the truth, or the estimate
+        if env.ball_source.estimator is not None:
+            seen_pos_w, seen_vel_w, _, _ = env.seen_ball(st)
+            seen_pos_h = rotate_yaw_inverse(seen_pos_w - st["pelvis_pos_w"], st["yaw"])
+            seen_vel_h = rotate_yaw_inverse(seen_vel_w - st["base_lin_vel_w"], st["yaw"])
+        groups = {"actor": torch.cat([proprio, env.perception.observation(seen_pos_h, seen_vel_h)], dim=-1),
                   "privileged": self.privileged(st, ball_pos_h, ball_vel_h)}
         if self.amp:
             groups["amp"] = self.amp_features()

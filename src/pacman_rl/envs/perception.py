@@ -127,9 +127,11 @@ class DepthCamera:
     the ball, and segmentation (not depth alone) decides which pixels are ball.
     """
 
-    def __init__(self, sim: BatchedSim, cfg: PerceptionCfg):
+    def __init__(self, sim: BatchedSim, cfg: PerceptionCfg, graph_key: str = "render"):
         self.sim = sim
         self.cfg = cfg
+        self.graph_key = graph_key
+        """The name of this camera's captured launch sequence (one per render context)."""
         k = cfg.supersample
         self.width, self.height = FRAME_W * k, FRAME_H * k
         with wp.ScopedDevice(sim.wp_device):
@@ -149,11 +151,15 @@ class DepthCamera:
                   inputs=[self.rc.depth_data, self.rc.seg_data, self._offset, sim.index.ball_geom,
                           self.cfg.far, self._masked])
 
+    def render_full(self) -> torch.Tensor:
+        """(N, 9k, 16k) masked planar depth in metres of the current state, one ray per pixel (a
+        view of the render buffer, overwritten by the next render)."""
+        self.sim.run_graph(self.graph_key, self._render)
+        return self.masked.view(-1, self.height, self.width)
+
     def render(self) -> torch.Tensor:
         """(N, 9, 16) masked depth in metres of the current state (pooled when supersampled)."""
-        self.sim.run_graph("render", self._render)
-        full = self.masked.view(-1, self.height, self.width)
-        return pool_low_percentile(full, self.cfg.supersample, self.cfg.pool_percentile)
+        return pool_low_percentile(self.render_full(), self.cfg.supersample, self.cfg.pool_percentile)
 
 
 class Perception:

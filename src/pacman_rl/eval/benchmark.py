@@ -82,10 +82,15 @@ class Result:
                 f"falls {sum(self.falls)}")
 
 
+BALL_SOURCES = ("truth", "estimator")
+"""``env.ball_source`` values: the simulator's ground truth, or the estimate from the head camera."""
+
+
 class PolicyAdapter:
     """Maps the env's actor observation to actions: statue, zero, or a TorchScript export."""
 
-    def __init__(self, spec: str, perception: str | None = None, barrier_filter: bool = False):
+    def __init__(self, spec: str, perception: str | None = None, barrier_filter: bool = False,
+                 ball_source: str = "truth"):
         self.spec = spec
         self.module = None
         self.meta: dict = {}
@@ -93,6 +98,13 @@ class PolicyAdapter:
             self.module, self.meta = load_policy(spec)
         self.perception = perception or self.meta.get("perception", "state")
         self.barrier_filter = barrier_filter
+        if ball_source not in BALL_SOURCES:
+            raise ValueError(f"ball source {ball_source!r}: expected one of {', '.join(BALL_SOURCES)}")
+        if ball_source == "estimator" and self.perception != "state" and not barrier_filter:
+            raise ValueError(f"--ball-source estimator feeds a state policy's ball terms and the +filter: this "
+                             f"{self.perception} policy without --barrier-filter reads neither")
+        self.ball_source = ball_source
+        """Where the state oracle's ball terms and the +filter's ball come from (``env.ball_source``)."""
         self.freeze = spec == "statue"
 
     def check_input(self, obs_dim: int) -> None:
@@ -107,16 +119,19 @@ class PolicyAdapter:
             return self.module(actor_obs.cpu()).to(actor_obs.device)
 
 
-def eval_config(policy: PolicyAdapter, num_envs: int, device: str, seed: int) -> Config:
+def eval_config(policy: PolicyAdapter, num_envs: int, device: str, seed: int, overrides=()) -> Config:
     """The benchmark's env config: clean stands (default pose, no joint noise, heading 0, zero
     command), no ball-free or walk-home worlds, no randomisation of physics, sensors or camera,
-    the policy's perception, the filter when asked. Deterministic for a given policy and seed."""
+    the policy's perception, the filter when asked, the policy's ball source (the estimator's
+    input keeps the training's depth noise: ``env.estimator.input_noise``), then ``overrides``
+    (``key=value``). Deterministic for a given policy and seed."""
     return load_config("base.yaml", [
         f"device={device}", f"seed={seed}", f"env.num_envs={num_envs}", f"env.perception={policy.perception}",
         f"env.barrier={'joint_cbf_filter' if policy.barrier_filter else 'none'}",
+        f"env.ball_source={policy.ball_source}",
         "env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.throws.standing_fraction=0.0",
         "env.camera.randomize=false", "env.randomization.enabled=false", "env.reference_init=0.0",
-        "env.home.fraction=0.0", "env.episode_length_s=30.0",
+        "env.home.fraction=0.0", "env.episode_length_s=30.0", *overrides,
     ])
 
 
@@ -275,8 +290,8 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
 def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str = "reset", device: str = "auto",
              num_envs: int | None = None, out: str | None = None, perception: str | None = None,
              barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12,
-             record: str | None = None, record_throws: int = 4) -> Result:
-    policy = PolicyAdapter(policy_spec, perception, barrier_filter)
+             record: str | None = None, record_throws: int = 4, ball_source: str = "truth") -> Result:
+    policy = PolicyAdapter(policy_spec, perception, barrier_filter, ball_source)
     throws = seeded_throws(throws_n, seed)
     if regime == "deployment":
         if walk_policy is None:
@@ -303,8 +318,8 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
         payload = {"policy": policy_spec, "regime": regime, "perception": policy.perception,
-                   "barrier_filter": barrier_filter, "hits": result.hits, "falls": result.falls,
-                   "summary": result.summary()}
+                   "barrier_filter": barrier_filter, "ball_source": ball_source, "hits": result.hits,
+                   "falls": result.falls, "summary": result.summary()}
         tmp = out_dir / "result.json.tmp"
         tmp.write_text(json.dumps(payload, indent=1))
         tmp.replace(out_dir / "result.json")
@@ -345,11 +360,13 @@ def find_walk_policy(runs_dir: str | Path) -> Path | None:
 
 def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
              num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12,
-             jobs: int = 1) -> list[dict]:
+             jobs: int = 1, ball_source: str = "truth") -> list[dict]:
     """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
 
     The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml).
     ``jobs`` > 1 evaluates that many entries at once in worker processes (same rows, same order).
+    ``ball_source`` applies to the entries that read the ball (state cells, +filter entries); the
+    camera cells without the filter read no ball and run as they are (each row records its source).
     The input is checked before anything runs, and ``out`` is written only once every row is in,
     so a grid that fails leaves nothing behind."""
     if not Path(runs_dir).is_dir():
@@ -366,8 +383,9 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
         variants = [(barrier, False)] + ([("joint_cbf_filter", True)] if barrier == "joint_cbf" else [])
         for column, use_filter in variants:
             for regime in regimes:
+                source = ball_source if (perception == "state" or use_filter) else "truth"
                 entries.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
-                                    use_filter=use_filter))
+                                    use_filter=use_filter, ball_source=source))
     for i, entry in enumerate(entries):
         entry["label"] = f"grid entry {i + 1}/{len(entries)}"
     run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
@@ -401,7 +419,7 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
     """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
     print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry['perception']} {entry['barrier']} ...",
           flush=True)
-    policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"])
+    policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"], entry.get("ball_source", "truth"))
     if entry["regime"] == "deployment":
         res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), deployment_worlds(len(throws), rounds),
                                     rounds, device, seed)
@@ -410,7 +428,8 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
     lo, hi = wilson_interval(res.successes, res.n)
     print(f"{entry['regime']:10s} {entry['perception']:12s} {entry['barrier']:16s} {res.summary()}", flush=True)
     return dict(regime=entry["regime"], perception=entry["perception"], barrier=entry["barrier"],
-                policy=entry["policy"], successes=res.successes, throws=res.n, falls=sum(res.falls),
+                policy=entry["policy"], ball_source=policy.ball_source, successes=res.successes, throws=res.n,
+                falls=sum(res.falls),
                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
                 fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0))
 
@@ -427,8 +446,11 @@ def _write_csv(rows: list[dict], path: Path) -> None:
 def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
     """The paper's table layout: ours (95 % interval) | paper | difference, per cell."""
     by = {(r["regime"], r["perception"], r["barrier"]): r for r in rows}
-    lines = [f"Success % over {throws_n} seeded throws (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ).",
-             "", "| regime | perception | " + " | ".join(BARRIER_COLUMNS) + " |",
+    estimated = sorted({f"{r['perception']}/{r['barrier']}" for r in rows if r.get("ball_source") == "estimator"})
+    source = (f" The ball of {', '.join(estimated)} is the head camera's estimate (--ball-source estimator), "
+              "not the truth." if estimated else "")
+    lines = [f"Success % over {throws_n} seeded throws (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ)."
+             + source, "", "| regime | perception | " + " | ".join(BARRIER_COLUMNS) + " |",
              "|---|---|" + "---|" * len(BARRIER_COLUMNS)]
     for (regime, perception), paper in PAPER.items():
         cells = []

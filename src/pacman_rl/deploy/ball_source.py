@@ -1,0 +1,152 @@
+"""The robot's own ball-state source: the head camera's depth + ball mask through ``estimator.py``.
+
+Owns what the deploy loop needs to run a state-oracle policy (and the +filter) without an external
+ball tracker (``--ball-source estimator``):
+
+- ``CameraPose``: the head camera's pose in the world from the robot's state, as
+  ``pose.LegOdometry`` does for the feet: the CPU MuJoCo model posed with the IMU attitude and
+  the measured joint angles (forward kinematics of the chain pelvis → torso → camera), the
+  pelvis's xy from the pose source and its height from the lower foot standing on the floor;
+- ``EstimatorBallSource``: per control step, the camera's (H, W) depth and mask → masked planar
+  depth → ``BallEstimator`` (N = 1) → the ``BallState`` the policy reads (the ball relative to the
+  pelvis in its heading frame; the pelvis's velocity from successive poses), with the estimate,
+  its covariance and the validity flag kept for recordings. Where there is no valid track the
+  policy sees the parked ball by its home (what training's oracle saw of a ball out of play).
+
+Bad input is one line (``ValueError``): a camera that gives no ball mask, or a mask whose shape is
+not the depth image's. It imports CPU MuJoCo (for the kinematics) but neither warp nor mujoco_warp.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from pacman_rl.config import EstimatorCfg, ThrowCfg
+from pacman_rl.deploy.backend import BallState, RobotState
+from pacman_rl.estimator import BallEstimate, BallEstimator, CameraModel, in_frame, yaw_rotation
+from pacman_rl.deploy.pose import yaw_of_quat
+
+
+class CameraPose:
+    """The head camera's world pose from one ``RobotState`` and the pelvis's xy."""
+
+    def __init__(self, model=None):
+        import mujoco
+
+        from pacman_rl.robot import g1
+        from pacman_rl.sim.scene import SceneIndex, build_model, default_qpos
+
+        self.mujoco = mujoco
+        self.model = model if model is not None else build_model()
+        self.data = mujoco.MjData(self.model)
+        self.index = SceneIndex.from_model(self.model)
+        self.feet = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in g1.FOOT_BODIES]
+        self.camera = self.index.camera
+        self.gimbal = self.index.gimbal_qpos
+        # the foot origins' height above the floor when standing (the default stand touches it)
+        self.data.qpos[:] = default_qpos(self.model, self.index)
+        mujoco.mj_kinematics(self.model, self.data)
+        self.foot_height = float(self.data.xpos[self.feet, 2].min())
+
+    def __call__(self, state: RobotState, xy, gimbal_angle: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(camera position (3,), camera → world rotation (3, 3), pelvis position (3,)), world, m."""
+        d, ix = self.data, self.index
+        d.qpos[ix.root_qpos] = [0.0, 0.0, 0.0, *state.quat]
+        d.qpos[ix.joint_qpos] = state.q
+        if self.gimbal is not None and gimbal_angle is not None:
+            d.qpos[self.gimbal] = gimbal_angle
+        self.mujoco.mj_kinematics(self.model, d)
+        self.mujoco.mj_camlight(self.model, d)
+        root = d.xpos[ix.root_body]
+        pelvis = np.array([float(xy[0]), float(xy[1]), self.foot_height - float(d.xpos[self.feet, 2].min() - root[2])])
+        cam_pos = pelvis + (d.cam_xpos[self.camera] - root)
+        return cam_pos, d.cam_xmat[self.camera].reshape(3, 3).copy(), pelvis
+
+
+class EstimatorBallSource:
+    """``BallState`` from the camera through the estimator, one ``update`` per control step.
+
+    ``camera``: a callable giving (depth (H, W) planar metres, ball mask (H, W) bool), the
+    backend's ``camera``; ``fovy``: its vertical field of view, degrees; ``dt``: the control step.
+    """
+
+    def __init__(self, camera, fovy: float, dt: float, cfg: EstimatorCfg | None = None,
+                 pose: CameraPose | None = None, where: str = "the robot"):
+        self.read = camera
+        self.where = where
+        self.cfg = cfg or EstimatorCfg()
+        self.dt = dt
+        depth, mask = self._image()
+        self.camera_model = CameraModel(depth.shape[1], depth.shape[0], float(fovy))
+        self.estimator = BallEstimator(1, self.camera_model, dt, self.cfg, dtype=torch.float64)
+        self.pose = pose or CameraPose()
+        park = ThrowCfg().park_offset
+        self._park = np.array([park[0], park[1], max(park[2], self.cfg.ball_radius)])
+        self.home_xy = np.zeros(2)
+        """Where the robot's station is (the parked ball lies by it), world frame."""
+        self._pelvis_prev: np.ndarray | None = None
+        self.pelvis_vel_w = np.zeros(3)
+        """(3,) the pelvis's velocity from successive poses, m/s (low-passed)."""
+        self.estimate: BallEstimate | None = None
+        """The latest estimate (world frame of the pose source), for recordings."""
+        self.estimate_h: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        """(pos (3,), vel (3,), cov (6, 6)) of the latest estimate relative to the pelvis, heading frame."""
+        self.warm_up()
+
+    def _image(self) -> tuple[np.ndarray, np.ndarray]:
+        """One camera reading, checked: (depth (H, W), mask (H, W) bool)."""
+        reading = self.read()
+        if not isinstance(reading, (tuple, list)) or len(reading) != 2 or reading[1] is None:
+            raise ValueError(f"the camera of {self.where} gives no ball mask: --ball-source estimator needs "
+                             "(depth, mask) from a ball tracker (deploy/segmenter.py)")
+        depth, mask = np.asarray(reading[0], dtype=np.float64), np.asarray(reading[1])
+        if depth.ndim != 2 or mask.shape != depth.shape:
+            raise ValueError(f"the camera of {self.where} gives a {mask.shape} mask for a {depth.shape} depth "
+                             "image: the ball mask must be the depth image's size")
+        return depth, mask.astype(bool)
+
+    def warm_up(self) -> None:
+        """Run the estimator's first calls (allocation, torch's first-call costs) at start, then forget."""
+        empty = torch.full((1, self.camera_model.height, self.camera_model.width), math.inf, dtype=torch.float64)
+        for _ in range(3):
+            self.estimator.update(empty, torch.zeros(1, 3, dtype=torch.float64),
+                                  torch.eye(3, dtype=torch.float64).unsqueeze(0))
+        self.estimator.reset()
+
+    def reset(self, home_xy=(0.0, 0.0)) -> None:
+        """A new run: no track; the station at ``home_xy``."""
+        self.estimator.reset()
+        self.home_xy = np.asarray(home_xy, dtype=np.float64)[:2]
+        self._pelvis_prev = None
+        self.pelvis_vel_w = np.zeros(3)
+
+    def update(self, state: RobotState, xy, image: tuple[np.ndarray, np.ndarray] | None = None,
+               gimbal_angle: float | None = None) -> BallState:
+        """This step's ball state for the policy: ``state`` and the pose source's ``xy`` place the
+        camera; ``image`` is this step's camera reading (read here when None)."""
+        depth, mask = self._image() if image is None else image
+        masked = np.where(mask & np.isfinite(depth) & (depth > 0), depth, np.inf)
+        cam_pos, cam_rot, pelvis = self.pose(state, xy, gimbal_angle)
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64)).unsqueeze(0)  # noqa: E731
+        est = self.estimator.update(t(masked), t(cam_pos), t(cam_rot))
+        self.estimate = est
+        if self._pelvis_prev is not None:  # one-pole low-pass of the pose's finite difference, 0.1 s
+            raw = (pelvis - self._pelvis_prev) / self.dt
+            a = self.dt / (self.dt + 0.1)
+            self.pelvis_vel_w = (1 - a) * self.pelvis_vel_w + a * raw
+        self._pelvis_prev = pelvis
+        yaw = yaw_of_quat(state.quat)
+        pos_h, vel_h, cov_h = in_frame(est, t(pelvis), yaw_rotation(torch.tensor([yaw], dtype=torch.float64)),
+                                       t(self.pelvis_vel_w))
+        self.estimate_h = (pos_h[0].numpy(), vel_h[0].numpy(), cov_h[0].numpy())
+        valid = bool(est.valid[0])
+        if valid:
+            return BallState(pos_h[0].numpy().copy(), vel_h[0].numpy().copy(), True)
+        c, s = math.cos(yaw), math.sin(yaw)
+        to_h = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        park_w = np.array([self.home_xy[0] + self._park[0], self.home_xy[1] + self._park[1], self._park[2]])
+        return BallState(to_h @ (park_w - pelvis), to_h @ -self.pelvis_vel_w, False)
