@@ -15,7 +15,9 @@ per bin of time since launch (0–0.6 s), the
 position and velocity RMS error over the throws with a valid track then, and the valid share; the
 same over every valid frame from 100 ms after the ball first entered the view (to 0.6 s after
 launch); the share of throws whose track was valid within 100 ms of first sight; the machine.
-``--set`` overrides config fields (e.g. an ablation of one noise term).
+``--set`` overrides config fields (e.g. an ablation of one noise term). ``--filter`` runs the
++filter (Joint-CBF projection) on the estimate and compares it, step by step on the same states,
+with the projection the truth would give (how often each acts, how far their targets differ).
 """
 
 from __future__ import annotations
@@ -38,12 +40,24 @@ AFTER_SIGHT = 0.1
 """The targets count from this long after the ball first enters the view, s."""
 
 
-def run(throws_n: int, seed: int, overrides: list[str], flight_s: float = 0.6) -> dict:
+def truth_projection(env, q_target: torch.Tensor):
+    """The Joint-CBF projection of ``q_target`` (N, 29) with the simulator's ball (what
+    ``DodgeEnv._joint_cbf`` computes with ``env.ball_source=truth``), on the env's current state."""
+    from pacman_rl.envs import barriers as B
+
+    st, bc = env._state(), env.cfg.env.barriers
+    pos, vel, gate = env._threat(st, env.launcher.in_flight, bc.sensing_range)
+    return B.joint_cbf(env.link_table, env._frames, pos, vel, st["ball_pos_w"], st["ball_vel_w"], env.sim.ball_radius,
+                       gate, st["joint_pos"], q_target, env.dt, alpha=bc.joint_alpha, d_buf=bc.buffer,
+                       delta_max=bc.urgency_max, t_alert=bc.urgency_time, d_safe=bc.safe_distance)
+
+
+def run(throws_n: int, seed: int, overrides: list[str], flight_s: float = 0.6, use_filter: bool = False) -> dict:
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.envs.launcher import seeded_throws
     from pacman_rl.eval.benchmark import SETTLE_STEPS, PolicyAdapter, eval_config
 
-    policy = PolicyAdapter("zero", "state", False, "estimator")
+    policy = PolicyAdapter("zero", "state", use_filter, "estimator")
     env = DodgeEnv(eval_config(policy, throws_n, "cpu", seed, overrides))
     env.terminate_on_hit = False  # no auto-reset at the hit: the flight's records end there instead
     throws = seeded_throws(throws_n, seed)
@@ -56,8 +70,14 @@ def run(throws_n: int, seed: int, overrides: list[str], flight_s: float = 0.6) -
     launched_at = torch.full((throws_n,), -1)
     over = torch.zeros(throws_n, dtype=torch.bool)  # the ball touched the robot, or the episode ended
     zero = torch.zeros(throws_n, 29)
+    cbf = []  # per step (filter): (in flight (N,), true acts, estimate acts, ‖Δ target‖, ‖true correction‖)
     t0 = time.monotonic()
     for step in range(steps):
+        if use_filter:  # both projections of the same target on the same state, before the step
+            q_target = env.default_joint_pos + env.action_scale * zero
+            seen, true = env._joint_cbf(q_target), truth_projection(env, q_target)
+            cbf.append((~over & (launched_at >= 0), true.acting, seen.acting, (seen.target - true.target).norm(dim=-1),
+                        (true.target - q_target).norm(dim=-1)))
         _, _, done, _ = env.step(zero)
         launched_at = torch.where((launched_at < 0) & env.launcher.launched, step, launched_at)
         over |= (launched_at >= 0) & (env.last_hit | done)
@@ -69,7 +89,18 @@ def run(throws_n: int, seed: int, overrides: list[str], flight_s: float = 0.6) -
                      (est.vel_w - st["ball_vel_w"]).norm(dim=-1)))
     wall = time.monotonic() - t0
     since, flying, visible, valid, e_pos, e_vel = (torch.stack(c, 1) for c in zip(*rows))  # (N, T)
-    return summarise(since, flying, visible, valid, e_pos, e_vel, dt, flight_s) | {
+    extra = {}
+    if use_filter:
+        live, t_act, s_act, d_target, t_corr = (torch.stack(c, 1) for c in zip(*cbf))
+        either = live & (t_act | s_act)
+        extra["filter"] = {
+            "steps_in_flight": int(live.sum()),
+            "true_acts": int((live & t_act).sum()), "estimate_acts": int((live & s_act).sum()),
+            "both_act": int((live & t_act & s_act).sum()),
+            "target_diff_rms_rad": float(d_target[either].pow(2).mean().sqrt()) if either.any() else 0.0,
+            "true_correction_rms_rad": float(t_corr[live & t_act].pow(2).mean().sqrt()) if (live & t_act).any() else 0.0,
+        }
+    return summarise(since, flying, visible, valid, e_pos, e_vel, dt, flight_s) | extra | {
         "throws": throws_n, "seed": seed, "overrides": overrides, "wall_s": round(wall, 1),
         "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"}
 
@@ -128,10 +159,18 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default=None, help="write the result as JSON here")
+    ap.add_argument("--filter", action="store_true",
+                    help="run the +filter on the estimate and compare its projection with the truth's each step")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    result = run(args.throws, args.seed, args.set)
+    result = run(args.throws, args.seed, args.set, use_filter=args.filter)
     print(markdown(result))
+    if args.filter:
+        f = result["filter"]
+        print(f"\n+filter (zero-action policy) on the estimate vs on the truth, same states, "
+              f"{f['steps_in_flight']} world-steps of flight: the truth's projection acts on {f['true_acts']}, the "
+              f"estimate's on {f['estimate_acts']}, both on {f['both_act']}; where either acts, their targets differ by "
+              f"{f['target_diff_rms_rad']:.3f} rad RMS (the truth's correction: {f['true_correction_rms_rad']:.3f} rad RMS)")
     print(f"({result['throws']} seeded throws, seed {result['seed']}, {' '.join(args.set) or 'the training noise'}; "
           f"{result['machine']}; {result['wall_s']} s)")
     if args.out:

@@ -45,8 +45,9 @@ def test_the_loop_names_what_a_backend_lacks(exports):
     import json
 
     g1_dry = G1LowLevel(json.loads((exports["link_cbf_state"] / "policy.json").read_text()), dry_run=True)
-    with pytest.raises(ValueError, match=r"^a state-oracle policy needs a ball-state source on the G1: use a camera "
-                                         r"policy, or give the backend an external ball tracker \(ball_source\)$"):
+    with pytest.raises(ValueError, match=r"^a state-oracle policy needs a ball-state source on the G1: use --ball-source "
+                                         r"estimator \(the head camera's depth and ball mask through estimator.py\), a "
+                                         r"camera policy, or give the backend an external ball tracker \(ball_source\)$"):
         DeployLoop(exports["link_cbf_state"], g1_dry)
     with pytest.raises(ValueError, match="a gimbal policy needs the gimbal's angle on the G1: use a fixed-camera policy"):
         DeployLoop(exports["link_cbf_gimbal"], G1LowLevel(g1_dry_meta(exports), dry_run=True,
@@ -169,9 +170,10 @@ class Block:
         if name.split('.')[0] in ('warp', 'mujoco_warp'):
             raise ImportError('blocked: ' + name)
 sys.meta_path.insert(0, Block())
-import pacman_rl.contract, pacman_rl.switch
+import pacman_rl.contract, pacman_rl.switch, pacman_rl.estimator
 import pacman_rl.deploy.backend, pacman_rl.deploy.observation, pacman_rl.deploy.perception_node
 import pacman_rl.deploy.pose, pacman_rl.deploy.segmenter, pacman_rl.deploy.unitree, pacman_rl.deploy.loop
+import pacman_rl.deploy.ball_source
 assert not any(m.split('.')[0] in ('warp', 'mujoco_warp') for m in sys.modules)
 print('ok')
 """

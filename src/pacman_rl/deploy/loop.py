@@ -120,6 +120,8 @@ class DeployLoop:
             self.estimator = EstimatorBallSource(backend.camera, float(self.meta["depth"]["fovy"]), self.dt,
                                                  estimator_cfg, where=backend.name)
         self.pose = pose_source or (ExternalPose(backend.base_pose) if BASE_POSE in caps else LegOdometry())
+        self.true_ball = None
+        """The backend's ball state read this step (for recordings; None where it has none)."""
         self.switch = ModeSwitch(1, self.dt)
         self.stats = LoopStats()
         self.last_action = np.zeros(len(self.dodge.default))
@@ -178,8 +180,11 @@ class DeployLoop:
                     self.estimator.reset(xy)
         if self.estimator is not None:
             ball = self.estimator.update(state, xy, image)
+            if self.recorder is not None and BALL_STATE in caps:  # the truth beside it, same instant
+                self.true_ball = self.backend.ball_state()
         else:
             ball = self.backend.ball_state() if BALL_STATE in caps else None
+            self.true_ball = ball
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
         obs = build(self._terms(state, np.zeros(3), self.dodge, ball), frame)
         a_dodge = self.dodge.act(obs)

@@ -1,5 +1,6 @@
-"""Looking at benchmark throws: a rerun recording (robot meshes, ball, depth, barrier, outcome) and the
-per-throw barrier trace plot (minimum clearance over time, hits marked).
+"""Looking at benchmark throws: a rerun recording (robot meshes, ball, depth, barrier, outcome; with
+``env.ball_source=estimator`` the estimated ball, its covariance ellipsoid and validity beside the
+true one) and the per-throw barrier trace plot (minimum clearance over time, hits marked).
 
 Owns only presentation: it reads env state through ``observe(env, step)`` callbacks and writes
 files; it never changes the simulation.
@@ -111,7 +112,12 @@ class RerunRecorder:
         clearance = min_clearance(env).cpu().numpy()
         st = env._state()
         ball = st["ball_pos_w"].cpu().numpy()
+        ball_vel = st["ball_vel_w"].cpu().numpy()
         radius = env.sim.ball_radius.cpu().numpy()
+        est = env.ball_source.estimate  # None unless env.ball_source = estimator
+        if est is not None:
+            est_pos, est_vel = est.pos_w.cpu().numpy(), est.vel_w.cpu().numpy()
+            est_cov, est_valid = est.cov_w.cpu().numpy(), est.valid.cpu().numpy()
         for w in self.worlds:
             for b in env.sim.index.robot_bodies:
                 q = xquat[w, b]
@@ -119,12 +125,48 @@ class RerunRecorder:
                        rr.Transform3D(translation=xpos[w, b], quaternion=[q[1], q[2], q[3], q[0]]))
             rr.log(f"world{w}/ball", rr.Points3D([ball[w]], radii=[radius[w]], colors=[[255, 120, 30]]))
             rr.log(f"world{w}/min_clearance", rr.Scalars(float(clearance[w])))
+            if est is not None:
+                log_estimate(rr, f"world{w}", est_pos[w], est_vel[w], est_cov[w], bool(est_valid[w]),
+                             env.cfg.env.estimator.ball_radius, ball[w], ball_vel[w])
             if env.perception.uses_camera:
                 rr.log(f"world{w}/depth", rr.DepthImage(env.perception.frame_m[w].cpu().numpy(), meter=1.0))
             if bool(env.last_hit[w]):
                 rr.log(f"world{w}/outcome", rr.TextLog("hit"))
             if bool(env.last_fall[w]):
                 rr.log(f"world{w}/outcome", rr.TextLog("fall"))
+
+
+def covariance_ellipsoid(cov: np.ndarray, sigmas: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """(3, 3) position covariance → (half sizes (3,), rotation quaternion x y z w (4,)) of its
+    ``sigmas``-σ ellipsoid (rerun's ``Ellipsoids3D``)."""
+    eigval, eigvec = np.linalg.eigh(0.5 * (cov + cov.T))
+    if np.linalg.det(eigvec) < 0:
+        eigvec[:, 0] = -eigvec[:, 0]
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(eigvec, dtype=np.float64).reshape(-1))
+    return sigmas * np.sqrt(np.clip(eigval, 0.0, None)), np.array([quat[1], quat[2], quat[3], quat[0]])
+
+
+def log_estimate(rr, path: str, pos: np.ndarray, vel: np.ndarray, cov: np.ndarray, valid: bool, radius: float,
+                 true_pos: np.ndarray | None = None, true_vel: np.ndarray | None = None) -> None:
+    """One frame of the ball-state estimate under ``path``: the estimated ball (blue; cleared when
+    the track is not valid), its 2-σ position ellipsoid, its velocity, the validity flag, and,
+    where given, the true ball's velocity and the position error."""
+    rr.log(f"{path}/estimate_valid", rr.Scalars(float(valid)))
+    if valid:
+        half, quat = covariance_ellipsoid(cov[:3, :3])
+        rr.log(f"{path}/estimate", rr.Points3D([pos], radii=[radius], colors=[[40, 120, 255]]))
+        rr.log(f"{path}/estimate_cov", rr.Ellipsoids3D(centers=[pos], half_sizes=[half], quaternions=[quat],
+                                                        colors=[[40, 120, 255, 90]]))
+        rr.log(f"{path}/estimate_vel", rr.Arrows3D(origins=[pos], vectors=[0.1 * vel], colors=[[40, 120, 255]]))
+        rr.log(f"{path}/estimate_pos_sd", rr.Scalars(float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))))
+        if true_pos is not None:
+            rr.log(f"{path}/estimate_error", rr.Scalars(float(np.linalg.norm(pos - true_pos))))
+    else:
+        for name in ("estimate", "estimate_cov", "estimate_vel"):
+            rr.log(f"{path}/{name}", rr.Clear(recursive=False))
+    if true_pos is not None and true_vel is not None:
+        rr.log(f"{path}/ball_vel", rr.Arrows3D(origins=[true_pos], vectors=[0.1 * true_vel], colors=[[255, 120, 30]]))
 
 
 def chain(*callbacks):
@@ -135,7 +177,9 @@ def chain(*callbacks):
 
 
 class LoopRecorder:
-    """``recorder`` of ``DeployLoop``: joint targets, depth frame, mode and gate decisions in rerun."""
+    """``recorder`` of ``DeployLoop``: joint targets, depth frame, mode and gate decisions in rerun;
+    with ``--ball-source estimator`` the estimated ball (its covariance, validity) beside the true
+    one where the backend has it, relative to the pelvis in the heading frame."""
 
     def __init__(self, path: str | Path):
         import rerun as rr
@@ -157,3 +201,14 @@ class LoopRecorder:
         if loop.last_report is not None:
             rep = loop.last_report
             rr.log("gate", rr.TextLog(f"{'accept' if rep.accepted else 'reject'}: {rep.reason}"))
+        # the ball relative to the pelvis, heading frame: the truth where the backend has it, the estimate
+        truth = loop.true_ball
+        if truth is not None and truth.live:
+            rr.log("ball_h/ball", rr.Points3D([truth.pos_h], radii=[0.1], colors=[[255, 120, 30]]))
+        elif truth is not None:
+            rr.log("ball_h/ball", rr.Clear(recursive=False))
+        if loop.estimator is not None and loop.estimator.estimate_h is not None:
+            pos, vel, cov = loop.estimator.estimate_h
+            log_estimate(rr, "ball_h", pos, vel, cov, bool(loop.estimator.estimate.valid[0]),
+                         loop.estimator.cfg.ball_radius, truth.pos_h if truth is not None else None,
+                         truth.vel_h if truth is not None else None)

@@ -1,0 +1,148 @@
+"""The deploy loop with ``--ball-source estimator``: a state-oracle policy fed by the robot's own
+camera through ``estimator.py`` on the CPU MuJoCo robot and on the G1 (dry run), and the one-line
+refusals (no camera, a camera without a mask, no ball source at all)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from pacman_rl import PROJECT_ROOT
+from pacman_rl.config import load_config
+from pacman_rl.contract import actor_layout, policy_metadata
+from pacman_rl.deploy.ball_source import CameraPose
+from pacman_rl.deploy.loop import DeployLoop
+from pacman_rl.deploy.mujoco_backend import MujocoBackend
+from pacman_rl.deploy.unitree import G1LowLevel
+from pacman_rl.envs.launcher import seeded_throws
+
+
+class _Linear(torch.nn.Module):
+    def __init__(self, dim: int, scale: float):
+        super().__init__()
+        gen = torch.Generator().manual_seed(0)
+        self.weight = torch.nn.Parameter(scale * torch.randn(29, dim, generator=gen))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(obs @ self.weight.t())
+
+
+def _export(path, perception: str, scale: float = 0.0):
+    path.mkdir(parents=True, exist_ok=True)
+    cfg = load_config("base.yaml", [f"env.perception={perception}"])
+    layout = actor_layout(4, perception)
+    dim = max(s.stop for s in layout.values())
+    torch.jit.script(_Linear(dim, scale)).save(str(path / "policy.pt"))
+    (path / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, dim, 0)))
+    return path
+
+
+@pytest.fixture(scope="module")
+def state_export(tmp_path_factory):
+    return _export(tmp_path_factory.mktemp("state"), "state")
+
+
+def test_camera_pose_from_the_robot_state_is_the_simulators():
+    """Forward kinematics of the measured joints and the IMU attitude, the pelvis's xy from the
+    pose source and its height from the stance foot: the camera's pose the simulator computes, to
+    1 cm and 0.01 rad, standing and in a lean."""
+    import mujoco
+
+    backend = MujocoBackend()
+    pose = CameraPose()
+    m, d, ix = backend.model, backend.data, backend.index
+    for lean in (0.0, 0.25):
+        d.qpos[ix.joint_qpos[12]] = lean  # waist yaw
+        d.qpos[ix.joint_qpos[14]] = lean  # waist pitch
+        mujoco.mj_forward(m, d)
+        foot_z = min(d.xpos[f, 2] for f in pose.feet)
+        d.qpos[2] += pose.foot_height - foot_z  # the stance foot on the floor, as the robot stands
+        mujoco.mj_forward(m, d)
+        state = backend.read_state()
+        cam_pos, cam_rot, pelvis = pose(state, d.qpos[:2])
+        assert np.abs(cam_pos - d.cam_xpos[ix.camera]).max() < 0.01
+        assert np.abs(cam_rot - d.cam_xmat[ix.camera].reshape(3, 3)).max() < 0.01
+        assert abs(pelvis[2] - d.qpos[2]) < 0.01
+
+
+def test_state_policy_on_the_mujoco_robot_reads_the_estimate(state_export):
+    """A state policy with --ball-source estimator on the CPU MuJoCo robot: its ball terms are the
+    estimator's, which follow the simulator's ball (heading frame, relative to the pelvis) to
+    ≤ 5 cm RMS while the track is valid (the simulated camera is clean); the track is valid within 100 ms of the ball's first
+    frame and not before the throw."""
+    backend = MujocoBackend()
+    loop = DeployLoop(state_export, backend, realtime=False, ball_source="estimator")
+    layout = loop.meta["layout"]
+    pos_slot = slice(layout["ball_pos_h"]["start"], layout["ball_pos_h"]["start"] + 3)
+    vel_slot = slice(layout["ball_vel_h"]["start"], layout["ball_vel_h"]["start"] + 3)
+    throws = seeded_throws(1, seed=5)
+    errors, valid, seen, hit = [], [], [], False
+    for k in range(75):
+        if k == 25:
+            backend.throw(throws, 0)
+        truth = backend.ball_state()  # at the instant the step reads the camera (the step then simulates)
+        loop.step()
+        est = loop.estimator.estimate
+        obs = loop.stats.observations[-1]
+        hit |= backend.events()["hit"]  # after a contact the ball is deflected: not the throw
+        ok = bool(est.valid[0])
+        valid.append(ok)
+        seen.append(bool(loop.estimator.estimator.measurement.present[0]))
+        if ok:
+            np.testing.assert_allclose(obs[pos_slot], loop.estimator.estimate_h[0], atol=1e-5)
+            np.testing.assert_allclose(obs[vel_slot], loop.estimator.estimate_h[1], atol=1e-5)
+            if truth.live and not hit:
+                errors.append(np.linalg.norm(obs[pos_slot] - truth.pos_h))
+    assert not any(valid[:25])
+    first = seen.index(True)
+    assert any(valid[first : first + 6])
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    print(f"{len(errors)} valid frames in flight, position rms {rms:.3f} m")
+    assert len(errors) > 10 and rms < 0.05
+
+
+def test_pacman_play_dry_run_on_the_g1_with_the_estimator(state_export):
+    """``pacman-play --backend unitree --dry-run`` runs a state export with --ball-source estimator
+    (the simulated G1's head camera through the estimator); without it the one-line refusal stays."""
+    def play(*extra):
+        return subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(state_export),
+                               "--backend", "unitree", "--dry-run", "--seconds", "2", "--throws", "1",
+                               "--no-realtime", *extra], capture_output=True, text=True, cwd=PROJECT_ROOT,
+                              timeout=600)
+
+    ok = play("--ball-source", "estimator")
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert ok.stdout.strip().splitlines()[-1].startswith("100 steps")
+    refused = play()
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+    assert "a state-oracle policy needs a ball-state source on the G1: use --ball-source estimator" in refused.stderr
+    assert "Traceback" not in refused.stderr
+
+
+def test_bad_input_is_one_line(state_export, tmp_path):
+    """No camera, a camera without a mask, a mask of the wrong size, a camera policy given the
+    estimator: one ``ValueError`` line each; through ``pacman-play``: exit 2, no traceback."""
+    meta = json.loads((state_export / "policy.json").read_text())
+    with pytest.raises(ValueError, match=r"^a state-oracle policy with --ball-source estimator needs a depth camera "
+                                         r"with a ball mask on the G1: give the backend a depth camera"):
+        DeployLoop(state_export, G1LowLevel(meta, dry_run=True), ball_source="estimator")
+    no_mask = G1LowLevel(meta, dry_run=True, camera=lambda: (np.ones((36, 64)), None))
+    with pytest.raises(ValueError, match=r"^the camera of the G1 gives no ball mask"):
+        DeployLoop(state_export, no_mask, ball_source="estimator")
+    depth_only = G1LowLevel(meta, dry_run=True, camera=lambda: np.ones((36, 64)))
+    with pytest.raises(ValueError, match=r"^the camera of the G1 gives no ball mask"):
+        DeployLoop(state_export, depth_only, ball_source="estimator")
+    wrong = G1LowLevel(meta, dry_run=True, camera=lambda: (np.ones((36, 64)), np.zeros((9, 16), bool)))
+    with pytest.raises(ValueError, match=r"^the camera of the G1 gives a \(9, 16\) mask for a \(36, 64\) depth image"):
+        DeployLoop(state_export, wrong, ball_source="estimator")
+    camera_policy = _export(tmp_path / "cam", "fixed_camera")
+    with pytest.raises(ValueError, match=r"^--ball-source estimator feeds a state-oracle policy's ball terms"):
+        DeployLoop(camera_policy, MujocoBackend(), ball_source="estimator")
+    proc = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(camera_policy), "--seconds", "1",
+                           "--ball-source", "estimator"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
