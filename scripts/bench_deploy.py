@@ -1,15 +1,17 @@
 """Deploy-loop step latency: a fixed-camera dodge policy with the walk policy loaded, on the CPU.
 
     taskset -c 0 python scripts/bench_deploy.py [--steps 3000] [--perception fixed_camera]
+    taskset -c 0 python scripts/bench_deploy.py --perception state --ball-source estimator
 
 Builds trained-shape exports (rsl-rl's 512-256-128 MLP actors with observation normalisers,
 random weights: inference costs what a trained policy's does) of the dodge cell and the walk
 policy, then runs ``DeployLoop`` on the CPU MuJoCo robot (its 64 × 36 head-camera depth by ray
 casting, the perception node, both policies every step, the walk ↔ dodge switch and its blend)
-for ``--steps`` control steps, a throw every 3 s. Printed: the loop's step latency (from reading
-the robot to the target being ready: what the 20 ms deadline bounds; the simulated robot's own
-physics runs after it, in ``send_targets``), mean, 99th percentile and worst, deadline misses,
-and the machine. Run it on an otherwise idle machine; ``taskset -c 0`` pins it to one core.
+for ``--steps`` control steps, a throw every 3 s (``--ball-source estimator``: a state policy's
+ball from the same camera through ``estimator.py``, the camera's pose from the joints'
+kinematics). Printed: the loop's step latency (from reading the robot to the target being ready:
+what the 20 ms deadline bounds; the simulated robot's own physics runs after it, in
+``send_targets``), mean, 99th percentile and worst, deadline misses, and the machine. Run it on an otherwise idle machine; ``taskset -c 0`` pins it to one core.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def trained_shape_export(config: str, out: Path) -> Path:
     dim = max(s.stop for s in layout.values())
     obs = TensorDict({"actor": torch.zeros(1, dim)}, batch_size=[1])
     actor = MLPModel(obs, {"actor": ["actor"]}, "actor", 29, list(t.actor_hidden_dims), t.activation, True,
-                     {"class_name": "GaussianDistribution", "init_std": 1.0})
+                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0})
     actor.obs_normalizer.update(torch.randn(64, dim))
     export_policy(actor, out, policy_metadata(cfg, layout, dim, 0))
     return out
@@ -51,6 +53,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--perception", default="fixed_camera", choices=["fixed_camera", "state", "gimbal"])
+    ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
+                    help="a state policy's ball: the simulator's truth, or the head camera through estimator.py")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -62,12 +66,13 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         dodge = trained_shape_export(f"{cell}.yaml", Path(tmp) / "dodge")
         walk = trained_shape_export("walk.yaml", Path(tmp) / "walk")
-        loop = DeployLoop(dodge, MujocoBackend(gimbal=args.perception == "gimbal"), walk, realtime=False)
+        loop = DeployLoop(dodge, MujocoBackend(gimbal=args.perception == "gimbal"), walk, realtime=False,
+                          ball_source=args.ball_source)
         seconds = args.steps * loop.dt
         times = list(np.arange(1.0, seconds, 3.0))
         stats = loop.run(seconds, seeded_throws(len(times), 0), times)
     lat = 1e3 * np.array(stats.latencies)
-    row = {"policy": args.perception, "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
+    row = {"policy": args.perception, "ball_source": args.ball_source, "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
            "p99_ms": round(float(np.percentile(lat, 99)), 3), "worst_ms": round(float(lat.max()), 3),
            "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "mode_switches": stats.switches,
            "throws": stats.throws, "machine": f"{platform.processor() or platform.machine()}, torch "
