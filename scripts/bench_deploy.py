@@ -1,7 +1,7 @@
 """Deploy-loop step latency: a fixed-camera dodge policy with the walk policy loaded, on the CPU.
 
     taskset -c 0 python scripts/bench_deploy.py [--steps 3000] [--perception fixed_camera]
-    taskset -c 0 python scripts/bench_deploy.py --perception state --ball-source estimator
+    taskset -c 0 python scripts/bench_deploy.py --perception state --ball-source estimator [--filter]
 
 Builds trained-shape exports (rsl-rl's 512-256-128 MLP actors with observation normalisers,
 random weights: inference costs what a trained policy's does) of the dodge cell and the walk
@@ -55,6 +55,7 @@ def main(argv=None) -> None:
     ap.add_argument("--perception", default="fixed_camera", choices=["fixed_camera", "state", "gimbal"])
     ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
                     help="a state policy's ball: the simulator's truth, or the head camera through estimator.py")
+    ap.add_argument("--filter", action="store_true", help="the +filter (Joint-CBF projection) on every target")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -67,12 +68,12 @@ def main(argv=None) -> None:
         dodge = trained_shape_export(f"{cell}.yaml", Path(tmp) / "dodge")
         walk = trained_shape_export("walk.yaml", Path(tmp) / "walk")
         loop = DeployLoop(dodge, MujocoBackend(gimbal=args.perception == "gimbal"), walk, realtime=False,
-                          ball_source=args.ball_source)
+                          ball_source=args.ball_source, barrier_filter=args.filter)
         seconds = args.steps * loop.dt
         times = list(np.arange(1.0, seconds, 3.0))
         stats = loop.run(seconds, seeded_throws(len(times), 0), times)
     lat = 1e3 * np.array(stats.latencies)
-    row = {"policy": args.perception, "ball_source": args.ball_source, "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
+    row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter, "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
            "p99_ms": round(float(np.percentile(lat, 99)), 3), "worst_ms": round(float(lat.max()), 3),
            "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "mode_switches": stats.switches,
            "throws": stats.throws, "machine": f"{platform.processor() or platform.machine()}, torch "

@@ -146,3 +146,71 @@ def test_bad_input_is_one_line(state_export, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(camera_policy), "--seconds", "1",
                            "--ball-source", "estimator"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+# ---------------------------------------------------------------------------- the +filter on the robot
+
+
+def test_the_robots_filter_is_the_benchmarks_projection():
+    """``JointFilter`` (the robot's +filter: CPU MuJoCo posed from the measured state, the ball
+    relative to the pelvis in its heading frame) gives the target the training code's
+    ``barriers.joint_cbf`` gives on the simulator's own world-frame state (pelvis at rest, so the
+    ball's relative and world velocities agree), to 1e-6 rad; it acts on an incoming ball."""
+    import mujoco
+
+    from pacman_rl.config import BarrierCfg
+    from pacman_rl.deploy.joint_filter import JointFilter
+    from pacman_rl.envs import barriers as B
+    from pacman_rl.robot import g1
+
+    backend = MujocoBackend()
+    m, d, ix = backend.model, backend.data, backend.index
+    filt = JointFilter(backend.control_dt)
+    table = B.LinkTable.from_model(m, ix, dtype=torch.float64)
+    c = BarrierCfg()
+    acted = 0
+    backend.throw(seeded_throws(1, seed=2), 0)
+    for k in range(25):
+        q_target = g1.DEFAULT_JOINT_POS + 0.2 * np.sin(0.3 * k + np.arange(29))
+        d.qvel[0:3] = 0.0  # the pelvis at rest: the two conventions for the ball's velocity agree
+        mujoco.mj_forward(m, d)
+        state, ball = backend.read_state(), backend.ball_state()
+        robot = filt(state, q_target, ball)
+        frames = B.frames_from_mjdata(d, ix.root_body)
+        pos, vel = B.link_points(table, frames)
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64)).unsqueeze(0)  # noqa: E731
+        b, v = ix.ball_qpos.start, ix.ball_qvel.start
+        ball_pos, ball_vel = t(d.qpos[b : b + 3]), t(d.qvel[v : v + 3])
+        gate = B.threat_gate(torch.tensor([ball.live]), ball_vel, c.min_ball_speed, ball_pos - t(d.qpos[:3]),
+                             c.sensing_range)
+        world = B.joint_cbf(table, frames, pos, vel, ball_pos, ball_vel, torch.tensor([0.1], dtype=torch.float64), gate,
+                            t(state.q), t(q_target), backend.control_dt, alpha=c.joint_alpha, d_buf=c.buffer,
+                            delta_max=c.urgency_max, t_alert=c.urgency_time, d_safe=c.safe_distance)
+        np.testing.assert_allclose(robot, world.target[0].numpy(), atol=1e-6)
+        acted += bool(filt.last.acting[0])
+        backend.send_targets(q_target)
+    assert acted > 5
+
+
+def test_filter_on_the_deploy_loop_with_the_estimate(state_export, tmp_path):
+    """``--filter --ball-source estimator`` on the MuJoCo robot: the sent targets are the projection
+    of the policy's (it acts while the ball comes), a camera policy may use it too; on the G1 dry
+    run it runs, and without a ball source the +filter is refused in one line."""
+    from pacman_rl.robot import g1
+
+    loop = DeployLoop(state_export, MujocoBackend(), realtime=False, ball_source="estimator", barrier_filter=True)
+    stats = loop.run(2.0, seeded_throws(1, seed=2), throw_times=[0.5])
+    assert stats.filter_acting > 3 and "filter acting on" in stats.summary()
+    moved = [np.abs(t - g1.DEFAULT_JOINT_POS).max() for t in stats.targets]  # a zero policy's own target: default
+    assert max(moved) > 1e-3 and moved[0] < 1e-9
+    cam = _export(tmp_path / "cam", "fixed_camera")
+    DeployLoop(cam, MujocoBackend(), realtime=False, ball_source="estimator", barrier_filter=True).run(0.2)
+    meta = json.loads((cam / "policy.json").read_text())
+    backend = G1LowLevel(meta, dry_run=True, camera=lambda: (np.ones((36, 64)), np.zeros((36, 64), bool)))
+    with pytest.raises(ValueError, match=r"^the \+filter needs a ball-state source on the G1: use --ball-source estimator"):
+        DeployLoop(cam, backend, barrier_filter=True)
+    ok = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(state_export), "--backend", "unitree",
+                         "--dry-run", "--seconds", "2", "--throws", "1", "--no-realtime", "--ball-source", "estimator",
+                         "--filter"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert "filter acting on" in ok.stdout

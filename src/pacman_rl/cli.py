@@ -165,8 +165,10 @@ def play_main(argv=None) -> None:
                     help="unitree backend: pack and validate every command, send nothing; a simulated G1 "
                          "(CPU MuJoCo) stands in for the robot and its head camera")
     ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
-                    help="a state policy's ball: the backend's ball state (simulator truth, an external tracker) or "
-                         "the estimate from the backend's depth camera and ball mask (estimator.py)")
+                    help="a state policy's ball and the +filter's: the backend's ball state (simulator truth, an "
+                         "external tracker) or the estimate from the backend's depth camera and ball mask (estimator.py)")
+    ap.add_argument("--filter", "--barrier-filter", dest="barrier_filter", action="store_true",
+                    help="+filter: send the Joint-CBF projection of each target (needs a ball: --ball-source)")
     ap.add_argument("--record", default=None, metavar="OUT.rrd",
                     help="rerun log of targets, depth, mode, gates (and the true and estimated ball)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
@@ -200,7 +202,7 @@ def play_main(argv=None) -> None:
 
             recorder = LoopRecorder(args.record)
         loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder,
-                          ball_source=args.ball_source)
+                          ball_source=args.ball_source, barrier_filter=args.barrier_filter)
         times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary())

@@ -125,15 +125,17 @@ BALL_SOURCES = ("truth", "estimator")
 an external tracker), or ``estimator``: the backend's camera through ``estimator.py``."""
 
 
-def policy_needs(meta: dict, ball_source: str = "truth") -> dict[str, str]:
-    """Capability → why the policy of ``policy.json`` ``meta`` needs it, its ball read from
-    ``ball_source``."""
+def policy_needs(meta: dict, ball_source: str = "truth", barrier_filter: bool = False) -> dict[str, str]:
+    """Capability → why the policy of ``policy.json`` ``meta`` needs it, its ball (and the
+    +filter's, where ``barrier_filter``) read from ``ball_source``."""
     perception = meta.get("perception", "state")
     needs = {}
-    if perception == "state" and ball_source == "estimator":
-        needs[DEPTH_CAMERA] = "a state-oracle policy with --ball-source estimator needs a depth camera with a ball mask"
-    elif perception == "state":
-        needs[BALL_STATE] = "a state-oracle policy needs a ball-state source"
+    reader = ("a state-oracle policy with the +filter" if perception == "state" and barrier_filter
+              else "a state-oracle policy" if perception == "state" else "the +filter" if barrier_filter else None)
+    if reader is not None and ball_source == "estimator":
+        needs[DEPTH_CAMERA] = f"{reader} with --ball-source estimator needs a depth camera with a ball mask"
+    elif reader is not None:
+        needs[BALL_STATE] = f"{reader} needs a ball-state source"
     if perception in ("fixed_camera", "gimbal"):
         needs[DEPTH_CAMERA] = f"a {perception} policy needs a depth camera with a ball mask"
     if perception == "gimbal":
@@ -149,11 +151,12 @@ HOW_TO_SERVE = {
 }
 
 
-def check_capabilities(meta: dict, backend: RobotBackend, ball_source: str = "truth") -> None:
-    """One line naming what ``backend`` lacks to serve the policy of ``meta`` (its ball read from
-    ``ball_source``), and how to fix it."""
+def check_capabilities(meta: dict, backend: RobotBackend, ball_source: str = "truth",
+                       barrier_filter: bool = False) -> None:
+    """One line naming what ``backend`` lacks to serve the policy of ``meta`` (its ball and the
+    +filter's read from ``ball_source``), and how to fix it."""
     if ball_source not in BALL_SOURCES:
         raise ValueError(f"ball source {ball_source!r}: expected one of {', '.join(BALL_SOURCES)}")
-    for capability, why in policy_needs(meta, ball_source).items():
+    for capability, why in policy_needs(meta, ball_source, barrier_filter).items():
         if capability not in backend.capabilities:
             raise ValueError(f"{why} on {backend.name}: {HOW_TO_SERVE[capability]}")

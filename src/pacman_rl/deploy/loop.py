@@ -23,6 +23,7 @@ import torch
 from pacman_rl.config import EstimatorCfg
 from pacman_rl.contract import check_policy, load_policy
 from pacman_rl.deploy.ball_source import EstimatorBallSource
+from pacman_rl.deploy.joint_filter import JointFilter
 from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBackend, RobotState, check_capabilities
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
@@ -59,11 +60,14 @@ class LoopStats:
     """Falls, each counted once (``rewards.fall_onset``: a robot that stays down fell once)."""
     switches: int = 0
     """Walk ↔ dodge mode changes."""
+    filter_acting: int | None = None
+    """With the +filter: steps on which its projection changed the target (None: no filter)."""
 
     def summary(self) -> str:
         lat = 1e3 * np.array(self.latencies or [0.0])
         line = (f"{len(self.latencies)} steps, latency mean {lat.mean():.2f} ms, worst {lat.max():.2f} ms, "
                 f"deadline misses {self.misses}, mode switches {self.switches}")
+        line += f", filter acting on {self.filter_acting} steps" if self.filter_acting is not None else ""
         return line + (f", throws {self.throws}, hits {self.hits}, falls {self.falls}" if self.throws else "")
 
 
@@ -92,12 +96,13 @@ class DeployLoop:
 
     def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None,
                  pose_source: PoseSource | None = None, clock=time.perf_counter, sleep=time.sleep,
-                 ball_source: str = "truth", estimator_cfg: EstimatorCfg | None = None):
+                 ball_source: str = "truth", estimator_cfg: EstimatorCfg | None = None,
+                 barrier_filter: bool = False):
         self.dodge = _Policy(policy)
         self.walk = _Policy(walk_policy) if walk_policy is not None else None
         self.backend = backend
         self.meta = self.dodge.meta
-        check_capabilities(self.meta, backend, ball_source)
+        check_capabilities(self.meta, backend, ball_source, barrier_filter)
         if self.walk is not None and self.walk.meta.get("perception") != "none":
             raise ValueError(f"--walk-policy: a walk policy has perception 'none', "
                              f"this one has {self.walk.meta.get('perception')!r}")
@@ -111,19 +116,23 @@ class DeployLoop:
         if self.node is not None:
             self.node.warm_up(backend.camera()[0].shape)
         self.ball_source = ball_source
-        if ball_source == "estimator" and self.meta["perception"] != "state":
-            raise ValueError(f"--ball-source estimator feeds a state-oracle policy's ball terms: this "
-                             f"{self.meta['perception']} policy reads none")
+        reads_ball = self.meta["perception"] == "state" or barrier_filter
+        if ball_source == "estimator" and not reads_ball:
+            raise ValueError(f"--ball-source estimator feeds a state-oracle policy's ball terms and the +filter: this "
+                             f"{self.meta['perception']} policy without --filter reads neither")
         self.estimator: EstimatorBallSource | None = None
-        """The ball from the backend's camera (``ball_source="estimator"``, a state policy)."""
-        if ball_source == "estimator" and self.meta["perception"] == "state":
+        """The ball from the backend's camera (``ball_source="estimator"``)."""
+        if ball_source == "estimator":
             self.estimator = EstimatorBallSource(backend.camera, float(self.meta["depth"]["fovy"]), self.dt,
                                                  estimator_cfg, where=backend.name)
+        self.filter = JointFilter(self.dt, ball_radius=self.estimator.cfg.ball_radius if self.estimator else None
+                                  ) if barrier_filter else None
+        """The +filter: the Joint-CBF projection of each target (``barrier_filter``)."""
         self.pose = pose_source or (ExternalPose(backend.base_pose) if BASE_POSE in caps else LegOdometry())
         self.true_ball = None
         """The backend's ball state read this step (for recordings; None where it has none)."""
         self.switch = ModeSwitch(1, self.dt)
-        self.stats = LoopStats()
+        self.stats = LoopStats(filter_acting=0 if self.filter is not None else None)
         self.last_action = np.zeros(len(self.dodge.default))
         self.last_target: np.ndarray | None = None
         self.home_xy = np.zeros(2)
@@ -198,7 +207,11 @@ class DeployLoop:
                 self._terms(state, command, self.walk, ball))
             action = self.switch.mix(t(a_dodge), t(self.walk.act(walk_obs)))[0].double().numpy()
         self._started = True
-        q_target = self._within_limits(self.dodge.default + self.dodge.scale * action)
+        q_target = self.dodge.default + self.dodge.scale * action
+        if self.filter is not None:  # +filter: the Joint-CBF projection of the target, with this step's ball
+            q_target = self.filter(state, q_target, ball)
+            self.stats.filter_acting += bool(self.filter.last.acting[0])
+        q_target = self._within_limits(q_target)
         latency = self.clock() - t0
         late = self.realtime and latency > self.dt and self.last_target is not None
         sent = self.last_target if late else q_target  # a late target is dropped: hold the last one

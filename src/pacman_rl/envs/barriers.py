@@ -13,7 +13,8 @@ Owns (SPEC §6):
 
 Everything per step is batched over worlds N and points P with torch: no Python loop over worlds
 or links, no host sync (no ``.item()``, no branching on tensor values), so it runs inside the
-env's step on CUDA as fused torch work. This module must not write simulator state, draw throws,
+env's step on CUDA as fused torch work. Only ``robot_frames`` touches warp (imported there): the
+deploy loop's +filter (``deploy/joint_filter.py``) runs the rest on CPU MuJoCo data. This module must not write simulator state, draw throws,
 hold per-world state between steps or know reward weights: the env combines its outputs.
 
 Conventions: ``_w`` tensors are in the world frame; joint tensors are in policy order (29, the
@@ -31,7 +32,6 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 import torch
-import warp as wp
 
 from pacman_rl.config import BarrierCfg
 from pacman_rl.rotations import velocity_at
@@ -249,6 +249,8 @@ def robot_frames(sim, root_body: int) -> RobotFrames:
     The views alias the simulator's arrays, which ``step``/``forward`` refresh in place, so the
     result can be built once at env construction and reused every step.
     """
+    import warp as wp  # here only: the robot side (deploy/joint_filter.py) runs the rest without warp
+
     d = sim.data
     t = wp.to_torch
     return RobotFrames(t(d.xpos), t(d.xmat), t(d.cvel), t(d.subtree_com)[:, root_body],
