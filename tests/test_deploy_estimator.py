@@ -214,3 +214,17 @@ def test_filter_on_the_deploy_loop_with_the_estimate(state_export, tmp_path):
                          "--filter"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert "filter acting on" in ok.stdout
+
+
+def test_play_recording_shows_the_true_and_the_estimated_ball(state_export, tmp_path):
+    """``pacman-play --record`` with the estimator: the recording is written and the loop kept, for
+    every step, the truth read at the camera's instant beside the estimate it logged."""
+    from pacman_rl.viz.record import LoopRecorder, covariance_ellipsoid
+
+    rec = tmp_path / "play.rrd"
+    loop = DeployLoop(state_export, MujocoBackend(), realtime=False, ball_source="estimator",
+                      recorder=LoopRecorder(rec))
+    loop.run(1.2, seeded_throws(1, seed=4), throw_times=[0.3])
+    assert rec.stat().st_size > 0 and loop.true_ball is not None
+    half, quat = covariance_ellipsoid(np.diag([4.0, 1.0, 0.25]))
+    assert sorted(np.round(half, 6).tolist()) == [1.0, 2.0, 4.0] and abs(np.linalg.norm(quat) - 1) < 1e-9

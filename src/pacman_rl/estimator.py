@@ -129,7 +129,9 @@ def measure_ball(depth: torch.Tensor, rays_c: torch.Tensor, camera: CameraModel,
     weight = inlier.to(rays_c.dtype) * cos_axis.pow(3)  # (N, P)
     bearing = weight @ rays_c  # (N, 3)
     bearing = bearing / bearing.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    bearing = torch.where(present.unsqueeze(-1), bearing, torch.zeros_like(bearing) + rays_c.new_tensor([0, 0, -1.0]))
+    axis = torch.zeros_like(bearing)
+    axis[:, 2] = -1.0  # no measurement: a placeholder bearing, the optical axis
+    bearing = torch.where(present.unsqueeze(-1), bearing, axis)
 
     cos_phi = (bearing @ rays_c.T).clamp(-1.0, 1.0)  # (N, P)
     sin2_phi = 1.0 - cos_phi.square()

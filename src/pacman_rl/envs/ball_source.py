@@ -20,6 +20,7 @@ import dataclasses
 import torch
 
 from pacman_rl.config import Config
+from pacman_rl.envs.perception import DepthCamera, randomize_depth
 from pacman_rl.estimator import BallEstimate, BallEstimator, CameraModel
 
 ESTIMATOR_SEED_OFFSET = 22
@@ -36,8 +37,6 @@ class BallSource:
         """The estimator (``estimator`` mode)."""
         if self.mode != "estimator":
             return
-        from pacman_rl.envs.perception import DepthCamera
-
         ec = cfg.env.estimator
         self.cfg = ec
         self.noise = cfg.env.camera
@@ -71,8 +70,6 @@ class BallSource:
         self.visible.copy_((clean < self.cfg.far).flatten(1).any(-1))
         depth = clean
         if self.cfg.input_noise:
-            from pacman_rl.envs.perception import randomize_depth
-
             depth = randomize_depth(clean, self.cfg.far, self.noise, self.gen)
         self.depth.copy_(depth)
         rot = sim.cam_xmat[:, cam].reshape(-1, 3, 3)  # (N, 3, 3) camera → world
