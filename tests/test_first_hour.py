@@ -242,7 +242,7 @@ def test_a_bad_override_names_the_override_not_the_file(tmp_path, capsys):
     from pacman_rl.cli import train_main
 
     run = tmp_path / "run"
-    cases = [("env.num_envz=8", "--set env.num_envz=8: unknown key 'env.num_envz' (valid: barrier, barriers,"),
+    cases = [("env.num_envz=8", "--set env.num_envz=8: unknown key 'env.num_envz' (valid: ball_source, barrier, barriers,"),
              ("env.num_envs=many", "--set env.num_envs=many: env.num_envs: expected int, got str 'many'"),
              ("env.throws={radius: 0.1}", "--set env.throws={radius: 0.1}: env.throws.radius: expected a pair")]
     for item, words in cases:
