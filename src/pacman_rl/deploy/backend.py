@@ -120,12 +120,22 @@ class RobotBackend(ABC):
         self.close()
 
 
-def policy_needs(meta: dict) -> dict[str, str]:
-    """Capability → why the policy of ``policy.json`` ``meta`` needs it."""
+BALL_SOURCES = ("truth", "estimator")
+"""Where a state-oracle policy's ball comes from: the backend's ``ball_state`` (a simulator's truth,
+an external tracker), or ``estimator``: the backend's camera through ``estimator.py``."""
+
+
+def policy_needs(meta: dict, ball_source: str = "truth", barrier_filter: bool = False) -> dict[str, str]:
+    """Capability → why the policy of ``policy.json`` ``meta`` needs it, its ball (and the
+    +filter's, where ``barrier_filter``) read from ``ball_source``."""
     perception = meta.get("perception", "state")
     needs = {}
-    if perception == "state":
-        needs[BALL_STATE] = "a state-oracle policy needs a ball-state source"
+    reader = ("a state-oracle policy with the +filter" if perception == "state" and barrier_filter
+              else "a state-oracle policy" if perception == "state" else "the +filter" if barrier_filter else None)
+    if reader is not None and ball_source == "estimator":
+        needs[DEPTH_CAMERA] = f"{reader} with --ball-source estimator needs a depth camera with a ball mask"
+    elif reader is not None:
+        needs[BALL_STATE] = f"{reader} needs a ball-state source"
     if perception in ("fixed_camera", "gimbal"):
         needs[DEPTH_CAMERA] = f"a {perception} policy needs a depth camera with a ball mask"
     if perception == "gimbal":
@@ -134,14 +144,19 @@ def policy_needs(meta: dict) -> dict[str, str]:
 
 
 HOW_TO_SERVE = {
-    BALL_STATE: "use a camera policy, or give the backend an external ball tracker (ball_source)",
+    BALL_STATE: "use --ball-source estimator (the head camera's depth and ball mask through estimator.py), "
+                "a camera policy, or give the backend an external ball tracker (ball_source)",
     DEPTH_CAMERA: "give the backend a depth camera with a ball mask (camera)",
     GIMBAL: "use a fixed-camera policy (the G1's head camera has no gimbal)",
 }
 
 
-def check_capabilities(meta: dict, backend: RobotBackend) -> None:
-    """One line naming what ``backend`` lacks to serve the policy of ``meta``, and how to fix it."""
-    for capability, why in policy_needs(meta).items():
+def check_capabilities(meta: dict, backend: RobotBackend, ball_source: str = "truth",
+                       barrier_filter: bool = False) -> None:
+    """One line naming what ``backend`` lacks to serve the policy of ``meta`` (its ball and the
+    +filter's read from ``ball_source``), and how to fix it."""
+    if ball_source not in BALL_SOURCES:
+        raise ValueError(f"ball source {ball_source!r}: expected one of {', '.join(BALL_SOURCES)}")
+    for capability, why in policy_needs(meta, ball_source, barrier_filter).items():
         if capability not in backend.capabilities:
             raise ValueError(f"{why} on {backend.name}: {HOW_TO_SERVE[capability]}")
