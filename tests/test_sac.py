@@ -6,6 +6,7 @@ every cell trains with it, and resume files stay under their limit for every cel
 from __future__ import annotations
 
 import io
+import json
 
 import pytest
 import torch
@@ -272,3 +273,20 @@ def test_every_cell_trains_with_sac_and_its_resume_files_fit(cell, tmp_path):
         sizes[algorithm] = buffer.tell()
     print(f"{cell}: resume.pt at full size: PPO {sizes['ppo']:,} B, SAC {sizes['sac']:,} B")
     assert max(sizes.values()) < RESUME_LIMIT_BYTES
+
+
+def test_sac_with_symmetry_trains_and_a_sac_teacher_distils(tmp_path):
+    """SAC with the left-right mirror augmentation (``train.sac.symmetry``) trains past its
+    warm-up; its export (the deterministic squashed mean) teaches a fixed-camera student by
+    DAgger like a PPO teacher does."""
+    teacher = tmp_path / "teacher"
+    train("link_cbf_state.yaml", [*TINY_SAC, "train.amp=false", "train.sac.symmetry=true", "train.max_iterations=3",
+                                  "train.sac.num_warmup_transitions=16"], run_dir=str(teacher))
+    ckpt = torch.load(teacher / "latest.pt", weights_only=False)
+    assert ckpt["num_critic_updates"] > 0  # updates ran, on mirrored batches too
+    student = tmp_path / "student"
+    train("link_cbf_fixedcam.yaml", ["device=cpu", "env.num_envs=4", "train.amp=false", "train.max_iterations=2",
+                                     "train.distill.num_steps_per_env=4", "train.actor_hidden_dims=[32,16]",
+                                     f"train.distill.teacher={teacher}"], run_dir=str(student))
+    meta = json.loads((student / "export" / "policy.json").read_text())
+    assert meta["algorithm"] == "dagger" and meta["perception"] == "fixed_camera"
