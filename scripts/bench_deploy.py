@@ -11,7 +11,8 @@ for ``--steps`` control steps, a throw every 3 s (``--ball-source estimator``: a
 ball from the same camera through ``estimator.py``, the camera's pose from the joints'
 kinematics). Printed: the loop's step latency (from reading the robot to the target being ready:
 what the 20 ms deadline bounds; the simulated robot's own physics runs after it, in
-``send_targets``), mean, 99th percentile and worst, deadline misses, and the machine. Run it on an otherwise idle machine; ``taskset -c 0`` pins it to one core.
+``send_targets``), mean, 99th percentile and worst, deadline misses, and the machine. Run it on an
+otherwise idle machine; ``taskset -c 0`` pins it to one core.
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ def main(argv=None) -> None:
     from pacman_rl.deploy.mujoco_backend import MujocoBackend
     from pacman_rl.envs.launcher import seeded_throws
 
-    cell = {"fixed_camera": "link_cbf_fixedcam", "state": "link_cbf_state", "gimbal": "link_cbf_gimbal"}[args.perception]
+    cell = {"fixed_camera": "link_cbf_fixedcam", "state": "link_cbf_state",
+            "gimbal": "link_cbf_gimbal"}[args.perception]
     with tempfile.TemporaryDirectory() as tmp:
         dodge = trained_shape_export(f"{cell}.yaml", Path(tmp) / "dodge")
         walk = trained_shape_export("walk.yaml", Path(tmp) / "walk")
@@ -73,7 +75,8 @@ def main(argv=None) -> None:
         times = list(np.arange(1.0, seconds, 3.0))
         stats = loop.run(seconds, seeded_throws(len(times), 0), times)
     lat = 1e3 * np.array(stats.latencies)
-    row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter, "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
+    row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter, "steps": len(lat),
+           "mean_ms": round(float(lat.mean()), 3),
            "p99_ms": round(float(np.percentile(lat, 99)), 3), "worst_ms": round(float(lat.max()), 3),
            "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "mode_switches": stats.switches,
            "throws": stats.throws, "machine": f"{platform.processor() or platform.machine()}, torch "

@@ -98,7 +98,8 @@ def run(throws_n: int, seed: int, overrides: list[str], flight_s: float = 0.6, u
             "true_acts": int((live & t_act).sum()), "estimate_acts": int((live & s_act).sum()),
             "both_act": int((live & t_act & s_act).sum()),
             "target_diff_rms_rad": float(d_target[either].pow(2).mean().sqrt()) if either.any() else 0.0,
-            "true_correction_rms_rad": float(t_corr[live & t_act].pow(2).mean().sqrt()) if (live & t_act).any() else 0.0,
+            "true_correction_rms_rad": (float(t_corr[live & t_act].pow(2).mean().sqrt())
+                                        if (live & t_act).any() else 0.0),
         }
     return summarise(since, flying, visible, valid, e_pos, e_vel, dt, flight_s) | extra | {
         "throws": throws_n, "seed": seed, "overrides": overrides, "wall_s": round(wall, 1),
@@ -169,8 +170,9 @@ def main(argv=None) -> None:
         f = result["filter"]
         print(f"\n+filter (zero-action policy) on the estimate vs on the truth, same states, "
               f"{f['steps_in_flight']} world-steps of flight: the truth's projection acts on {f['true_acts']}, the "
-              f"estimate's on {f['estimate_acts']}, both on {f['both_act']}; where either acts, their targets differ by "
-              f"{f['target_diff_rms_rad']:.3f} rad RMS (the truth's correction: {f['true_correction_rms_rad']:.3f} rad RMS)")
+              f"estimate's on {f['estimate_acts']}, both on {f['both_act']}; where either acts, their targets "
+              f"differ by {f['target_diff_rms_rad']:.3f} rad RMS (the truth's correction: "
+              f"{f['true_correction_rms_rad']:.3f} rad RMS)")
     print(f"({result['throws']} seeded throws, seed {result['seed']}, {' '.join(args.set) or 'the training noise'}; "
           f"{result['machine']}; {result['wall_s']} s)")
     if args.out:

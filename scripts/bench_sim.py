@@ -137,7 +137,8 @@ def main(argv=None) -> None:
             ctrl = bench_env(env, args.seconds)
             render_s = bench_render(env, args.seconds / 2)
             step_s = n / ctrl
-            rows.append(dict(worlds=n, perception=mode, barrier=barrier, raw_physics_steps_s=raw, env_control_steps_s=ctrl,
+            rows.append(dict(worlds=n, perception=mode, barrier=barrier, raw_physics_steps_s=raw,
+                             env_control_steps_s=ctrl,
                              env_physics_steps_s=ctrl * env.sim.substeps, ratio=ctrl * env.sim.substeps / raw,
                              step_ms=1e3 * step_s, render_ms=1e3 * render_s, render_share=render_s / step_s))
             name = device_name(env.sim.device)
@@ -152,7 +153,8 @@ def main(argv=None) -> None:
           "| env physics-equiv / raw | step ms | render ms | render share |")
     print("|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['worlds']} | {r['perception']} | {r['barrier']} | {r['raw_physics_steps_s']:,.0f} | {r['env_control_steps_s']:,.0f} "
+        print(f"| {r['worlds']} | {r['perception']} | {r['barrier']} | {r['raw_physics_steps_s']:,.0f} "
+              f"| {r['env_control_steps_s']:,.0f} "
               f"| {r['ratio']:.2f} | {r['step_ms']:.2f} | {r['render_ms']:.2f} | {100 * r['render_share']:.0f} % |")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -65,13 +65,15 @@ def readme(reports: list[Plausibility], frames: dict[str, int]) -> str:
         "",
         "## Plausibility (`pacman_rl.motions.plausibility`)",
         "",
-        "Thresholds: joint limit excess ≤ {:g} rad; stance-foot slip ≤ {:g} m; lowest foot capsule ≥ {:g} m;".format(
-            plausibility.MAX_LIMIT_VIOLATION, plausibility.MAX_STANCE_SLIP, plausibility.MIN_FOOT_HEIGHT),
-        "stance sole tilt ≤ {:g} rad; joint speed ≤ {:g} rad/s; joint acceleration ≤ {:g} rad/s²;".format(
-            plausibility.MAX_STANCE_TILT, plausibility.MAX_JOINT_SPEED, plausibility.MAX_JOINT_ACC),
-        "airborne ≤ {:g} s; ZMP of the CoM motion ≤ {:g} m outside the support polygon".format(
-            plausibility.MAX_AIRBORNE_TIME, plausibility.MAX_ZMP_OUTSIDE),
-        "(a foot is in contact while its lowest capsule point is below {:g} m).".format(plausibility.CONTACT_HEIGHT),
+        (f"Thresholds: joint limit excess ≤ {plausibility.MAX_LIMIT_VIOLATION:g} rad; "
+         f"stance-foot slip ≤ {plausibility.MAX_STANCE_SLIP:g} m; "
+         f"lowest foot capsule ≥ {plausibility.MIN_FOOT_HEIGHT:g} m;"),
+        (f"stance sole tilt ≤ {plausibility.MAX_STANCE_TILT:g} rad; "
+         f"joint speed ≤ {plausibility.MAX_JOINT_SPEED:g} rad/s; "
+         f"joint acceleration ≤ {plausibility.MAX_JOINT_ACC:g} rad/s²;"),
+        (f"airborne ≤ {plausibility.MAX_AIRBORNE_TIME:g} s; "
+         f"ZMP of the CoM motion ≤ {plausibility.MAX_ZMP_OUTSIDE:g} m outside the support polygon"),
+        f"(a foot is in contact while its lowest capsule point is below {plausibility.CONTACT_HEIGHT:g} m).",
         "",
         "```",
         Plausibility.HEADER,

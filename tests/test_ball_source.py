@@ -107,7 +107,8 @@ def test_pacman_eval_records_the_ball_source(tmp_path):
     saved = json.loads((tmp_path / "est" / "result.json").read_text())
     assert saved["ball_source"] == "estimator" and saved["barrier_filter"] and saved["summary"] == res.summary()
     assert (tmp_path / "est.rrd").stat().st_size > 0
-    proc = subprocess.run([sys.executable, "-m", "pacman_rl", "eval", "--policy", "zero", "--perception", "fixed_camera",
+    proc = subprocess.run([sys.executable, "-m", "pacman_rl", "eval", "--policy", "zero",
+                           "--perception", "fixed_camera",
                            "--ball-source", "estimator", "--throws", "1", "--device", "cpu"],
                           capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1

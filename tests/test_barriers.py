@@ -277,9 +277,10 @@ def test_projection_is_the_closest_point_of_the_halfspace():
     qp_err = 0.0
     for i in torch.nonzero(acts).flatten()[:15].tolist():
         vd, e, bi = v_des[i].numpy(), eta[i].numpy(), b[i].item()
-        res = minimize(lambda x: np.sum((x - vd) ** 2), np.zeros(j), jac=lambda x: 2 * (x - vd),
+        res = minimize(lambda x, vd=vd: np.sum((x - vd) ** 2), np.zeros(j), jac=lambda x, vd=vd: 2 * (x - vd),
                        method="SLSQP", options={"ftol": 1e-12, "maxiter": 200},
-                       constraints=[{"type": "ineq", "fun": lambda x: bi - e @ x, "jac": lambda x: -e}])
+                       constraints=[{"type": "ineq", "fun": lambda x, bi=bi, e=e: bi - e @ x,
+                                     "jac": lambda x, e=e: -e}])
         assert res.success
         qp_err = max(qp_err, np.abs(res.x - v[i].numpy()).max())
     # brute force: no feasible point among many random ones near v_des is closer than v*

@@ -19,7 +19,7 @@ def test_graph_step_matches_eager(perception):
     graph, eager = DodgeEnv(cfg, cuda_graph=True), DodgeEnv(cfg, cuda_graph=False)
     gen = torch.Generator(device="cuda").manual_seed(0)
     launched = 0
-    for k in range(12):
+    for _ in range(12):
         actions = 0.2 * torch.randn(64, 29, device="cuda", generator=gen)
         obs_g, rew_g, done_g, ext_g = graph.step(actions)
         obs_e, rew_e, done_e, ext_e = eager.step(actions)

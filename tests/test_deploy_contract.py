@@ -13,14 +13,14 @@ import pytest
 import torch
 
 from pacman_rl import PROJECT_ROOT
-from pacman_rl.deploy.backend import (BALL_STATE, BASE_POSE, ROBOT_STATE, BallState, RobotBackend, RobotState)
+from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, ROBOT_STATE, BallState, RobotBackend, RobotState
 from pacman_rl.deploy.loop import DeployLoop
 from pacman_rl.deploy.mujoco_backend import MujocoBackend
 from pacman_rl.deploy.pose import LegOdometry
 from pacman_rl.deploy.unitree import HG_MOTOR_SLOTS, G1LowLevel, LowCmd, MotorCmd, default_joint_range
 from pacman_rl.envs.launcher import seeded_throws
-from pacman_rl.robot import g1
 from pacman_rl.rl.train import train
+from pacman_rl.robot import g1
 from pacman_rl.switch import DODGE, WALK, ModeSwitch
 
 TINY = ["device=cpu", "env.num_envs=2", "train.ppo.num_steps_per_env=2", "train.max_iterations=1", "train.amp=false"]
@@ -45,11 +45,13 @@ def test_the_loop_names_what_a_backend_lacks(exports):
     import json
 
     g1_dry = G1LowLevel(json.loads((exports["link_cbf_state"] / "policy.json").read_text()), dry_run=True)
-    with pytest.raises(ValueError, match=r"^a state-oracle policy needs a ball-state source on the G1: use --ball-source "
-                                         r"estimator \(the head camera's depth and ball mask through estimator.py\), a "
-                                         r"camera policy, or give the backend an external ball tracker \(ball_source\)$"):
+    with pytest.raises(ValueError, match=r"^a state-oracle policy needs a ball-state source on the G1: "
+                                         r"use --ball-source estimator \(the head camera's depth and ball mask "
+                                         r"through estimator.py\), a camera policy, or give the backend an "
+                                         r"external ball tracker \(ball_source\)$"):
         DeployLoop(exports["link_cbf_state"], g1_dry)
-    with pytest.raises(ValueError, match="a gimbal policy needs the gimbal's angle on the G1: use a fixed-camera policy"):
+    with pytest.raises(ValueError,
+                       match="a gimbal policy needs the gimbal's angle on the G1: use a fixed-camera policy"):
         DeployLoop(exports["link_cbf_gimbal"], G1LowLevel(g1_dry_meta(exports), dry_run=True,
                                                           camera=lambda: (np.ones((36, 64)), np.zeros((36, 64), bool))))
     with pytest.raises(ValueError, match="needs a depth camera with a ball mask on the G1"):
@@ -119,7 +121,8 @@ class _Replay(RobotBackend):
     def read_state(self):
         yaw = self.poses[self.k][1]
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-        return RobotState(q=g1.DEFAULT_JOINT_POS.copy(), dq=np.zeros(29), quat=quat, gyro=np.zeros(3), stamp=0.02 * self.k)
+        return RobotState(q=g1.DEFAULT_JOINT_POS.copy(), dq=np.zeros(29), quat=quat, gyro=np.zeros(3),
+                          stamp=0.02 * self.k)
 
     def base_pose(self):
         return np.array(self.poses[self.k][0]), self.poses[self.k][1]
@@ -243,8 +246,8 @@ def _fake_sdk(bridge: _Bridge) -> dict[str, types.ModuleType]:
     crc = types.ModuleType("unitree_sdk2py.utils.crc")
     crc.CRC = CRC
     mods = {name: types.ModuleType(name) for name in ("unitree_sdk2py", "unitree_sdk2py.core", "unitree_sdk2py.idl",
-                                                     "unitree_sdk2py.idl.unitree_hg", "unitree_sdk2py.idl.unitree_hg.msg",
-                                                     "unitree_sdk2py.utils")}
+                                                     "unitree_sdk2py.idl.unitree_hg",
+                                                     "unitree_sdk2py.idl.unitree_hg.msg", "unitree_sdk2py.utils")}
     mods.update({channel.__name__: channel, default.__name__: default, dds.__name__: dds, crc.__name__: crc})
     return mods
 
@@ -280,7 +283,8 @@ def test_every_g1_command_of_a_simulated_run_is_valid(exports, cell, monkeypatch
         q = np.array([m.q for m in active])
         assert all(m.mode == 1 for m in active) and all(m.mode == 0 and m.kp == 0 for m in spare)
         assert np.isfinite(q).all() and (q >= limits[:, 0] - 1e-6).all() and (q <= limits[:, 1] + 1e-6).all()
-        assert np.array_equal(np.float32([m.kp for m in active]), kp) and np.array_equal(np.float32([m.kd for m in active]), kd)
+        assert np.array_equal(np.float32([m.kp for m in active]), kp)
+        assert np.array_equal(np.float32([m.kd for m in active]), kd)
         assert msg.mode_machine == 5 and msg.crc == _mirror(msg).compute_crc()
     if cell == "link_cbf_fixedcam":
         assert any((obs[384:528] < 1.0).any() for obs in loop.stats.observations)  # the ball reached the policy

@@ -73,8 +73,8 @@ def test_camera_pose_from_the_robot_state_is_the_simulators():
 def test_state_policy_on_the_mujoco_robot_reads_the_estimate(state_export):
     """A state policy with --ball-source estimator on the CPU MuJoCo robot: its ball terms are the
     estimator's, which follow the simulator's ball (heading frame, relative to the pelvis) to
-    ≤ 5 cm RMS while the track is valid (the simulated camera is clean); the track is valid within 100 ms of the ball's first
-    frame and not before the throw."""
+    ≤ 5 cm RMS while the track is valid (the simulated camera is clean); the track is valid within
+    100 ms of the ball's first frame and not before the throw."""
     backend = MujocoBackend()
     loop = DeployLoop(state_export, backend, realtime=False, ball_source="estimator")
     layout = loop.meta["layout"]
@@ -207,9 +207,11 @@ def test_filter_on_the_deploy_loop_with_the_estimate(state_export, tmp_path):
     DeployLoop(cam, MujocoBackend(), realtime=False, ball_source="estimator", barrier_filter=True).run(0.2)
     meta = json.loads((cam / "policy.json").read_text())
     backend = G1LowLevel(meta, dry_run=True, camera=lambda: (np.ones((36, 64)), np.zeros((36, 64), bool)))
-    with pytest.raises(ValueError, match=r"^the \+filter needs a ball-state source on the G1: use --ball-source estimator"):
+    with pytest.raises(ValueError,
+                       match=r"^the \+filter needs a ball-state source on the G1: use --ball-source estimator"):
         DeployLoop(cam, backend, barrier_filter=True)
-    ok = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(state_export), "--backend", "unitree",
+    ok = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(state_export),
+                         "--backend", "unitree",
                          "--dry-run", "--seconds", "2", "--throws", "1", "--no-realtime", "--ball-source", "estimator",
                          "--filter"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
     assert ok.returncode == 0, ok.stderr[-2000:]

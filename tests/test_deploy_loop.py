@@ -11,13 +11,12 @@ import torch
 from conftest import cpu_config
 
 from pacman_rl.config import EnvCfg, load_config
+from pacman_rl.contract import actor_layout, policy_metadata
 from pacman_rl.deploy.backend import RobotState
-from pacman_rl.contract import policy_metadata
 from pacman_rl.deploy.loop import DeployLoop, projected_gravity_np
 from pacman_rl.deploy.mujoco_backend import MujocoBackend
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
-from pacman_rl.contract import actor_layout
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.launcher import seeded_throws
 from pacman_rl.robot import g1
@@ -170,7 +169,8 @@ def test_deploy_observation_matches_the_training_env():
             _, _, done, _ = env.step(0.3 * torch.randn(2, 29, generator=gen))
         ix = env.sim.index
         qpos, qvel = env.sim.qpos[0].double().numpy(), env.sim.qvel[0].double().numpy()
-        state = RobotState(q=qpos[ix.joint_qpos], dq=qvel[ix.joint_qvel], quat=qpos[3:7], gyro=qvel[3:6], stamp=k * 0.02)
+        state = RobotState(q=qpos[ix.joint_qpos], dq=qvel[ix.joint_qvel], quat=qpos[3:7], gyro=qvel[3:6],
+                           stamp=k * 0.02)
         terms = {"base_ang_vel": state.gyro, "projected_gravity": projected_gravity_np(state.quat),
                  "command": np.zeros(3), "joint_pos": state.q - g1.DEFAULT_JOINT_POS, "joint_vel": state.dq,
                  "last_action": env.actions[0].double().numpy()}

@@ -14,14 +14,18 @@ import pytest
 import torch
 
 from pacman_rl.config import load_config
-from pacman_rl.contract import policy_metadata
+from pacman_rl.contract import actor_layout, policy_metadata
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import GateConfig, PerceptionNode
 from pacman_rl.deploy.segmenter import ColorSegmenter, LearnedTrackerAdapter
-from pacman_rl.deploy.unitree import (HG_MOTOR_SLOTS, CommandError, G1LowLevel, SDKMissingError,
-                                      crc32_mpeg2, unitree_crc32)
-from pacman_rl.contract import actor_layout
-from pacman_rl.envs.dodge import DodgeEnv
+from pacman_rl.deploy.unitree import (
+    HG_MOTOR_SLOTS,
+    CommandError,
+    G1LowLevel,
+    SDKMissingError,
+    crc32_mpeg2,
+    unitree_crc32,
+)
 from pacman_rl.envs.observations import term_major_permutation
 from pacman_rl.envs.perception import FrameStack, normalize_depth, pool_low_percentile
 from pacman_rl.robot import g1
@@ -338,7 +342,8 @@ def test_observation_builder_rejects_mismatches(meta):
 def sdk_crc_bitwise(packed: bytes) -> int:
     """A line-by-line transcription of unitree_sdk2py's ``__Crc32`` over ``__Trans(packed)``."""
     n = (len(packed) >> 2) - 1
-    data = [packed[i * 4] | packed[i * 4 + 1] << 8 | packed[i * 4 + 2] << 16 | packed[i * 4 + 3] << 24 for i in range(n)]
+    data = [packed[i * 4] | packed[i * 4 + 1] << 8 | packed[i * 4 + 2] << 16 | packed[i * 4 + 3] << 24
+            for i in range(n)]
     crc, poly = 0xFFFFFFFF, 0x04C11DB7
     for current in data:
         bit = 1 << 31

@@ -49,8 +49,8 @@ def test_teacher_group_is_the_state_oracle_observation(teacher, perception):
 def test_dagger_mixes_the_teacher_out_and_the_student_learns_it(teacher, tmp_path):
     from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
 
-    cfg = load_config("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}", "train.distill.mix_iterations=2",
-                                                 "train.distill.epochs=4"])
+    cfg = load_config("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}",
+                                                 "train.distill.mix_iterations=2", "train.distill.epochs=4"])
     env = DodgeEnv(cfg)
     runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
     alg = runner.alg
@@ -78,12 +78,13 @@ def test_dagger_mixes_the_teacher_out_and_the_student_learns_it(teacher, tmp_pat
 
 def test_distilled_student_trains_exports_and_resumes(teacher, tmp_path):
     run = tmp_path / "student"
-    train("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}", "train.max_iterations=2"], run_dir=str(run))
+    train("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}", "train.max_iterations=2"],
+          run_dir=str(run))
     meta = json.loads((run / "export" / "policy.json").read_text())
     assert meta["perception"] == "fixed_camera" and meta["obs_dim"] == 960
     assert "success_rate" in (run / "curve.csv").read_text().splitlines()[0]  # the same learning curves as RL
-    train("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}", "train.max_iterations=3"], run_dir=str(run),
-          resume=str(run / "resume.pt"))
+    train("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}", "train.max_iterations=3"],
+          run_dir=str(run), resume=str(run / "resume.pt"))
     ckpt = torch.load(run / "latest.pt", weights_only=False)
     assert ckpt["iter"] == 2 and ckpt["dagger_updates"] == 3
 
@@ -96,4 +97,5 @@ def test_a_teacher_must_be_a_state_policy_of_the_same_barrier(teacher, tmp_path)
     with pytest.raises(ConfigError, match="state-oracle"):
         train("link_cbf_gimbal.yaml", [*TINY, f"train.distill.teacher={camera}"], run_dir=str(tmp_path / "b"))
     with pytest.raises(FileNotFoundError, match="no exported policy"):
-        train("link_cbf_gimbal.yaml", [*TINY, f"train.distill.teacher={tmp_path / 'nothing'}"], run_dir=str(tmp_path / "c"))
+        train("link_cbf_gimbal.yaml", [*TINY, f"train.distill.teacher={tmp_path / 'nothing'}"],
+              run_dir=str(tmp_path / "c"))

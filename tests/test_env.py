@@ -109,7 +109,8 @@ def test_history_is_term_major_oldest_first(env):
     slot = env.layout["last_action"]
     frames = obs[0, slot.start : slot.stop].reshape(slot.frames, slot.dim)[:, 0]
     assert frames.tolist() == [0.0, 1.0, 2.0, 3.0]
-    obs = env.observations.build(env._state(), torch.tensor([True, False]))["actor"]  # reset fills with the newest frame
+    # reset fills with the newest frame
+    obs = env.observations.build(env._state(), torch.tensor([True, False]))["actor"]
     frames0 = obs[0, slot.start : slot.stop].reshape(slot.frames, slot.dim)[:, 0]
     frames1 = obs[1, slot.start : slot.stop].reshape(slot.frames, slot.dim)[:, 0]
     assert frames0.tolist() == [3.0] * 4 and frames1.tolist() == [1.0, 2.0, 3.0, 3.0]
@@ -148,7 +149,7 @@ def test_unactuated_stand_falls_and_is_penalised():
     """Zero action holds the default targets only: the G1 sags and tips over within ~2 s."""
     env = DodgeEnv(cpu_config(2, "env.throws.standing_fraction=1.0", "env.reset_joint_noise=0.0"))
     zero = torch.zeros(2, env.num_actions)
-    for k in range(1, 150):
+    for k in range(1, 150):  # noqa: B007 -- k is read after the loop
         _, reward, done, extras = env.step(zero)
         if done.any():
             break

@@ -12,8 +12,7 @@ import torch
 
 from pacman_rl.config import EstimatorCfg, PerceptionCfg, SimCfg
 from pacman_rl.envs.perception import randomize_depth
-from pacman_rl.estimator import (BallEstimator, CameraModel, in_frame, measure_ball, pixel_rays, project,
-                                 yaw_rotation)
+from pacman_rl.estimator import BallEstimator, CameraModel, in_frame, measure_ball, pixel_rays, project, yaw_rotation
 
 CAMERA = CameraModel(64, 36, SimCfg().camera_fovy)
 """The project's head camera at the deploy MuJoCo robot's resolution (16 × 9 supersampled 4×)."""
@@ -299,7 +298,8 @@ def test_filter_converges_on_a_clean_parabola_and_through_the_bounce():
     bounce = int((v[1:, 2] > v[:-1, 2] + 1.0).nonzero()[0]) + 1
     assert 25 < bounce < 35
     cam_pos, cam_rot = _static_camera(len(p))
-    depth = render_sphere(((p - cam_pos).unsqueeze(-2) @ cam_rot).squeeze(-2), torch.full((len(p),), 0.1, dtype=torch.float64))
+    depth = render_sphere(((p - cam_pos).unsqueeze(-2) @ cam_rot).squeeze(-2),
+                          torch.full((len(p),), 0.1, dtype=torch.float64))
     assert not touches_border(depth).any() and (depth < FAR).flatten(1).any(-1).all()  # in view all along
     est = BallEstimator(1, CAMERA, DT, EstimatorCfg(), dtype=torch.float64)
     pos, vel, _, valid = _run(est, p, TRAJ["radius"], None)

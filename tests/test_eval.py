@@ -9,8 +9,7 @@ import torch
 
 from pacman_rl import cli
 from pacman_rl.config import load_config
-from pacman_rl.contract import policy_metadata
-from pacman_rl.contract import actor_layout
+from pacman_rl.contract import actor_layout, policy_metadata
 from pacman_rl.eval.benchmark import Result, evaluate, wilson_interval
 from pacman_rl.robot import g1
 
@@ -80,7 +79,7 @@ class _Zero(torch.nn.Module):
 def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
     from pacman_rl.eval.benchmark import run_grid
 
-    for name, barrier in (("none_state", "none"), ("joint_cbf_state", "joint_cbf")):
+    for name, _ in (("none_state", "none"), ("joint_cbf_state", "joint_cbf")):
         export = tmp_path / "runs" / name / "20260101-000000" / "export"
         export.mkdir(parents=True)
         cfg = load_config(f"{name}.yaml")
@@ -121,7 +120,8 @@ def test_deployment_regime_accounts_for_every_throw(tmp_path):
     torch.jit.script(_Zero()).save(str(tmp_path / "walk" / "policy.pt"))
     (tmp_path / "walk" / "policy.json").write_text(
         json.dumps(policy_metadata(walk_cfg, actor_layout(4, "none"), 384, 0)))
-    result = run_deployment_regime(PolicyAdapter(str(dodge)), PolicyAdapter(str(tmp_path / "walk" / "policy.pt"), "none"),
+    result = run_deployment_regime(PolicyAdapter(str(dodge)),
+                                   PolicyAdapter(str(tmp_path / "walk" / "policy.pt"), "none"),
                                    worlds=2, rounds=2, device="cpu", walk_max_steps=25)
     assert result.n == 4 and result.regime == "deployment"
     assert "recovery_falls" in result.extra

@@ -76,7 +76,8 @@ def test_overrides_accumulate_and_name_themselves():
     assert args.set == ["env.num_envs=16", "device=cpu", "train.seed=1"]
     cfg = load_config("link_cbf_state.yaml", ["env.num_envs=16", "device=cpu", "env.num_envs=32"])
     assert (cfg.env.num_envs, cfg.device) == (32, "cpu")  # all applied, a later one wins
-    with pytest.raises(ConfigError, match=r"^--set env.reference_init=2: env.reference_init = 2.0 must be in \[0, 1\]$"):
+    with pytest.raises(ConfigError,
+                       match=r"^--set env.reference_init=2: env.reference_init = 2.0 must be in \[0, 1\]$"):
         load_config("link_cbf_state.yaml", ["env.reference_init=2"])
 
 
@@ -162,9 +163,11 @@ def test_resume_errors_name_their_source(exported, tmp_path):
     base = ["--set", "device=cpu", "env.num_envs=2", *TINY]
     state = exported / "state"
     _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "a"), "--resume",
-                         str(state / "export" / "policy.pt"), *base), "is not a training checkpoint (an exported policy?)")
+                         str(state / "export" / "policy.pt"), *base),
+                    "is not a training checkpoint (an exported policy?)")
     _one_line_error(_cli("train", "--config", "none_state.yaml", "--run-dir", str(tmp_path / "b"), "--resume",
-                         str(state / "latest.pt"), *base), "was trained with barrier 'link_cbf', this config has 'none'")
+                         str(state / "latest.pt"), *base),
+                    "was trained with barrier 'link_cbf', this config has 'none'")
     _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "c"), "--resume",
                          str(state / "resume.pt"), *base, "train.algorithm=sac"),
                     "was trained with learner 'ppo', this config has 'sac'")
@@ -187,7 +190,8 @@ def test_quiet_by_default_and_the_module_lists_its_commands():
 def test_dependencies_are_bounded_and_pinned_for_ci():
     project = tomllib.loads((PROJECT_ROOT / "pyproject.toml").read_text())["project"]
     deps = project["dependencies"] + project["optional-dependencies"]["dev"]
-    pins = {re.split(r"==", line)[0].strip().lower() for line in (PROJECT_ROOT / "constraints.txt").read_text().splitlines()
+    pins = {re.split(r"==", line)[0].strip().lower()
+            for line in (PROJECT_ROOT / "constraints.txt").read_text().splitlines()
             if line.strip() and not line.startswith("#")}
     for dep in deps:
         name = re.split(r"[<>=!]", dep)[0].strip().lower()
@@ -242,7 +246,8 @@ def test_a_bad_override_names_the_override_not_the_file(tmp_path, capsys):
     from pacman_rl.cli import train_main
 
     run = tmp_path / "run"
-    cases = [("env.num_envz=8", "--set env.num_envz=8: unknown key 'env.num_envz' (valid: ball_source, barrier, barriers,"),
+    cases = [("env.num_envz=8",
+              "--set env.num_envz=8: unknown key 'env.num_envz' (valid: ball_source, barrier, barriers,"),
              ("env.num_envs=many", "--set env.num_envs=many: env.num_envs: expected int, got str 'many'"),
              ("env.throws={radius: 0.1}", "--set env.throws={radius: 0.1}: env.throws.radius: expected a pair")]
     for item, words in cases:

@@ -11,8 +11,15 @@ import torch
 from conftest import cpu_config
 
 from pacman_rl.envs.dodge import DodgeEnv
-from pacman_rl.envs.perception import (FRAME_H, FRAME_W, FrameStack, Perception, gimbal_target, normalize_depth,
-                                       randomize_depth)
+from pacman_rl.envs.perception import (
+    FRAME_H,
+    FRAME_W,
+    FrameStack,
+    Perception,
+    gimbal_target,
+    normalize_depth,
+    randomize_depth,
+)
 from pacman_rl.robot import g1
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import build_model
@@ -141,7 +148,8 @@ def test_own_arm_hides_the_ball():
     perc, _ = _camera(2)
     sim = perc.sim
     _arm_pose(perc, raised=True)
-    hand = int(np.flatnonzero([sim.mj_model.geom(i).name == "right_hand_collision" for i in range(sim.mj_model.ngeom)])[0])
+    hand = int(np.flatnonzero([sim.mj_model.geom(i).name == "right_hand_collision"
+                               for i in range(sim.mj_model.ngeom)])[0])
     cam, _ = _cam_pose(sim)
     import warp as wp
     hand_pos = wp.to_torch(sim.data.geom_xpos)[0, hand].double()

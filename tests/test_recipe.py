@@ -15,10 +15,10 @@ from rsl_rl.modules import EmpiricalNormalization
 
 from pacman_rl.config import ThrowCfg, load_config
 from pacman_rl.envs.dodge import DodgeEnv
-from pacman_rl.switch import goto_command
 from pacman_rl.envs.launcher import Throws
 from pacman_rl.envs.perception import FRAME_H, FRAME_W, clutter_frames, normalize_depth, randomize_depth
 from pacman_rl.robot import g1
+from pacman_rl.switch import goto_command
 
 TINY = ["device=cpu", "train.actor_hidden_dims=[32,32]", "train.critic_hidden_dims=[32,32]",
         "train.amp.hidden_dims=[32,32]", "train.amp.pairs_per_step=1", "train.save_interval=1"]
@@ -266,7 +266,7 @@ def test_a_rolling_ball_hits_after_touching_the_floor_and_a_velocity_jump_is_a_h
     _ball_at(env, 0, [0.9, 0.0, 0.1], [-4.0, 0.0, 0.0])  # rolling on the floor into the feet
     _ball_at(env, 1, [0.0, 8.0, 1.5], [0.0, 2.0, 0.0])  # flying far from the robot
     floor = hit0 = False
-    for k in range(30):
+    for _ in range(30):
         env.step(_zero(env))
         floor |= bool(env.sim.ball_floor[0])
         hit0 |= bool(env.last_hit[0])

@@ -16,8 +16,7 @@ from tensordict import TensorDict
 from pacman_rl.config import load_config
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.launcher import seeded_throws
-from pacman_rl.rl.train import (RESUME_LIMIT_BYTES, PacmanRunner, compact_checkpoint, env_options, rsl_rl_config,
-                                train)
+from pacman_rl.rl.train import RESUME_LIMIT_BYTES, PacmanRunner, compact_checkpoint, env_options, rsl_rl_config, train
 
 TINY_SAC = ["device=cpu", "env.num_envs=8", "train.algorithm=sac", "train.sac.num_steps_per_env=2",
             "train.sac.updates_per_step=1", "train.sac.batch_size=32", "train.sac.replay_per_world=32",
@@ -121,8 +120,7 @@ def test_a_time_out_bootstraps_from_its_terminal_observation_and_a_hit_does_not(
     obs = env.get_observations()
     ended = {}
     with torch.inference_mode():
-        for step in range(80):
-            obs_before = obs
+        for _ in range(80):
             obs, rewards, dones, extras = env.step(alg.act(obs))
             slot = alg.storage.step
             alg.process_env_step(obs, rewards, dones, extras)

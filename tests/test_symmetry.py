@@ -16,8 +16,14 @@ from tensordict import TensorDict
 from pacman_rl.contract import actor_layout
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.launcher import seeded_throws
-from pacman_rl.rl.symmetry import (data_augmentation, joint_mirror, mirror_actions, mirror_amp_features,
-                                   mirror_observations, symmetry_tables)
+from pacman_rl.rl.symmetry import (
+    data_augmentation,
+    joint_mirror,
+    mirror_actions,
+    mirror_amp_features,
+    mirror_observations,
+    symmetry_tables,
+)
 from pacman_rl.robot import g1
 from pacman_rl.sim.scene import SceneIndex, build_model
 
@@ -71,8 +77,8 @@ def test_default_pose_limits_and_gains_are_mirror_consistent():
     a = torch.randn(5, g1.NUM_JOINTS, generator=torch.Generator().manual_seed(0))
     q_target = torch.tensor(g1.DEFAULT_JOINT_POS) + torch.tensor(g1.ACTION_SCALE) * a.double()
     mirrored_target = torch.tensor(sign) * q_target[:, perm]  # the mirror of the target the env commands
-    assert torch.allclose(torch.tensor(g1.DEFAULT_JOINT_POS) + torch.tensor(g1.ACTION_SCALE) * mirror_actions(a).double(),
-                          mirrored_target)
+    assert torch.allclose(torch.tensor(g1.DEFAULT_JOINT_POS)
+                          + torch.tensor(g1.ACTION_SCALE) * mirror_actions(a).double(), mirrored_target)
 
 
 def test_mirrored_pose_mirrors_every_body():

@@ -48,9 +48,9 @@ def test_run_writes_checkpoints_and_exports(state_run):
 
 
 def test_export_reproduces_the_training_policy(state_run):
+    from pacman_rl.config import load_config
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
-    from pacman_rl.config import load_config
 
     cfg = load_config("link_cbf_state.yaml", [*TINY, "train.amp=false"])
     env = DodgeEnv(cfg)

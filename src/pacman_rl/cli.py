@@ -208,7 +208,8 @@ def play_main(argv=None) -> None:
                          "(CPU MuJoCo) stands in for the robot and its head camera")
     ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
                     help="a state policy's ball and the +filter's: the backend's ball state (simulator truth, an "
-                         "external tracker) or the estimate from the backend's depth camera and ball mask (estimator.py)")
+                         "external tracker) or the estimate from the backend's depth camera and ball mask "
+                         "(estimator.py)")
     ap.add_argument("--filter", "--barrier-filter", dest="barrier_filter", action="store_true",
                     help="+filter: send the Joint-CBF projection of each target (needs a ball: --ball-source)")
     ap.add_argument("--record", default=None, metavar="OUT.rrd",

@@ -281,7 +281,8 @@ class BallEstimator:
             speed = v.norm(dim=-1, keepdim=True)
             acc = acc - cfg.drag * speed * v
             unit = v / speed.clamp_min(1e-6)
-            dacc_dv = -cfg.drag * (speed.unsqueeze(-1) * e + speed.unsqueeze(-1) * unit.unsqueeze(-1) * unit.unsqueeze(-2))
+            dacc_dv = -cfg.drag * (speed.unsqueeze(-1) * e
+                                   + speed.unsqueeze(-1) * unit.unsqueeze(-1) * unit.unsqueeze(-2))
         p_new = p + v * dt + 0.5 * acc * dt * dt
         v_new = v + acc * dt
         F = torch.cat([torch.cat([e + 0.5 * dt * dt * dacc_dv, e * dt + 0.5 * dt * dt * dacc_dv], -1),
@@ -292,8 +293,10 @@ class BallEstimator:
         floor = cfg.floor_height + cfg.ball_radius
         below = p_new[:, 2] < floor
         bounce = below & (v_new[:, 2] < -cfg.bounce_min_speed)
-        z = torch.where(bounce, 2 * floor - p_new[:, 2], torch.where(below, torch.full_like(p_new[:, 2], floor), p_new[:, 2]))
-        vz = torch.where(bounce, -cfg.restitution * v_new[:, 2], torch.where(below, v_new[:, 2].clamp_min(0.0), v_new[:, 2]))
+        z = torch.where(bounce, 2 * floor - p_new[:, 2],
+                        torch.where(below, torch.full_like(p_new[:, 2], floor), p_new[:, 2]))
+        vz = torch.where(bounce, -cfg.restitution * v_new[:, 2],
+                         torch.where(below, v_new[:, 2].clamp_min(0.0), v_new[:, 2]))
         keep_xy = torch.where(bounce, torch.full_like(vz, cfg.bounce_friction), torch.ones_like(vz))
         p_new = torch.cat([p_new[:, :2], z.unsqueeze(-1)], -1)
         v_new = torch.cat([v_new[:, :2] * keep_xy.unsqueeze(-1), vz.unsqueeze(-1)], -1)

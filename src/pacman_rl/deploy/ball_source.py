@@ -26,8 +26,8 @@ import torch
 
 from pacman_rl.config import EstimatorCfg, ThrowCfg
 from pacman_rl.deploy.backend import BallState, RobotState
-from pacman_rl.estimator import BallEstimate, BallEstimator, CameraModel, in_frame, yaw_rotation
 from pacman_rl.deploy.pose import yaw_of_quat
+from pacman_rl.estimator import BallEstimate, BallEstimator, CameraModel, in_frame, yaw_rotation
 
 
 class CameraPose:

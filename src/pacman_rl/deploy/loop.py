@@ -22,9 +22,9 @@ import torch
 
 from pacman_rl.config import EstimatorCfg
 from pacman_rl.contract import check_policy, load_policy
+from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBackend, RobotState, check_capabilities
 from pacman_rl.deploy.ball_source import EstimatorBallSource
 from pacman_rl.deploy.joint_filter import JointFilter
-from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, SIMULATED, RobotBackend, RobotState, check_capabilities
 from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
 from pacman_rl.deploy.pose import ExternalPose, LegOdometry, PoseSource

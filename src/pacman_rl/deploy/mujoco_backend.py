@@ -20,15 +20,23 @@ import torch
 
 from pacman_rl.config import EnvCfg, SimCfg, ThrowCfg
 from pacman_rl.contract import gimbal_target
-from pacman_rl.deploy.backend import (BALL_STATE, BASE_POSE, DEPTH_CAMERA, GIMBAL, ROBOT_STATE, SIMULATED,
-                                      BallState, RobotBackend, RobotState)
+from pacman_rl.deploy.backend import (
+    BALL_STATE,
+    BASE_POSE,
+    DEPTH_CAMERA,
+    GIMBAL,
+    ROBOT_STATE,
+    SIMULATED,
+    BallState,
+    RobotBackend,
+    RobotState,
+)
 from pacman_rl.deploy.pose import yaw_of_quat
 from pacman_rl.envs.launcher import Throws, launch_state
 from pacman_rl.envs.rewards import fall_state
-from pacman_rl.rotations import projected_gravity
 from pacman_rl.robot import g1
-from pacman_rl.sim.scene import (BALL_GROUP, BALL_PARK, ROBOT_COLLISION_GROUP, SceneIndex, build_model,
-                                 default_qpos)
+from pacman_rl.rotations import projected_gravity
+from pacman_rl.sim.scene import BALL_GROUP, BALL_PARK, ROBOT_COLLISION_GROUP, SceneIndex, build_model, default_qpos
 
 
 class MujocoBackend(RobotBackend):

@@ -59,7 +59,7 @@ class ObservationBuilder:
         self.history_terms = {n: d for n, (_, f, d) in self.layout.items() if n != DEPTH_SLOT and n not in ORACLE_SLOTS}
         """Name → dim of each term kept in the proprioceptive history, in layout order."""
         self.oracle_terms = {n: self.layout[n][2] for n in ORACLE_SLOTS if n in self.layout}
-        for name, dim in self.history_terms.items():
+        for name, _ in self.history_terms.items():
             frames = self.layout[name][1]
             if frames != history:
                 raise ValueError(f"policy metadata: term {name!r} has {frames} frames but history is {history}")
@@ -91,7 +91,8 @@ class ObservationBuilder:
         implied, cursor = 0, 0
         for name, (start, frames, dim) in self.layout.items():
             if start != cursor:
-                raise ValueError(f"policy metadata: slot {name!r} starts at {start}, expected {cursor} (gap or overlap)")
+                raise ValueError(f"policy metadata: slot {name!r} starts at {start}, expected {cursor} "
+                                 "(gap or overlap)")
             cursor = start + frames * dim
             implied = cursor
         if implied != self.obs_dim:
@@ -110,7 +111,8 @@ class ObservationBuilder:
         given = set(terms)
         if given != expected:
             missing, extra = sorted(expected - given), sorted(given - expected)
-            raise ValueError(f"observation terms: missing {missing}, unexpected {extra} (policy expects {sorted(expected)})")
+            raise ValueError(f"observation terms: missing {missing}, unexpected {extra} "
+                             f"(policy expects {sorted(expected)})")
         return {n: self._term(terms, n, d) for n, d in {**self.history_terms, **self.oracle_terms}.items()}
 
     def _depth(self, depth_frame) -> np.ndarray | None:

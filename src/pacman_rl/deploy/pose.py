@@ -29,7 +29,7 @@ def yaw_of_quat(quat: np.ndarray) -> float:
 class PoseSource(ABC):
     """The base pose of the robot, one update per control step."""
 
-    def reset(self, state: RobotState, xy=(0.0, 0.0)) -> None:
+    def reset(self, state: RobotState, xy=(0.0, 0.0)) -> None:  # noqa: B027 -- optional hook: no-op for stateless sources
         """Start here (``xy``, with the heading of ``state``)."""
 
     @abstractmethod

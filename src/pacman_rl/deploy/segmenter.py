@@ -41,7 +41,7 @@ class BallSegmenter(ABC):
     def segment(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """The ball mask of this frame."""
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 -- optional hook: no-op for segmenters without state
         """Forget any tracking state (a new stream, a new throw)."""
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:

@@ -26,8 +26,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pacman_rl.deploy.backend import (BALL_STATE, DEPTH_CAMERA, ROBOT_STATE, SIMULATED, BallState, RobotBackend,
-                                      RobotState)
+from pacman_rl.deploy.backend import (
+    BALL_STATE,
+    DEPTH_CAMERA,
+    ROBOT_STATE,
+    SIMULATED,
+    BallState,
+    RobotBackend,
+    RobotState,
+)
 from pacman_rl.robot import g1
 
 NUM_MOTORS = g1.NUM_JOINTS
@@ -234,7 +241,8 @@ class G1LowLevel(RobotBackend):
     def _check_gains(self, kp: np.ndarray, kd: np.ndarray) -> None:
         for name, gains, top in (("kp", kp, self.kp_max), ("kd", kd, self.kd_max)):
             if gains.shape != (NUM_MOTORS,):
-                raise CommandError(f"{name}: {gains.shape[0] if gains.ndim == 1 else gains.shape} values, expected {NUM_MOTORS}")
+                raise CommandError(f"{name}: {gains.shape[0] if gains.ndim == 1 else gains.shape} values, "
+                                   f"expected {NUM_MOTORS}")
             bad = np.flatnonzero(~np.isfinite(gains) | (gains < 0) | (gains > top * (1 + 1e-6)))
             if bad.size:
                 i = int(bad[0])

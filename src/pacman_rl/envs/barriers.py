@@ -14,8 +14,9 @@ Owns (SPEC §6):
 Everything per step is batched over worlds N and points P with torch: no Python loop over worlds
 or links, no host sync (no ``.item()``, no branching on tensor values), so it runs inside the
 env's step on CUDA as fused torch work. Only ``robot_frames`` touches warp (imported there): the
-deploy loop's +filter (``deploy/joint_filter.py``) runs the rest on CPU MuJoCo data. This module must not write simulator state, draw throws,
-hold per-world state between steps or know reward weights: the env combines its outputs.
+deploy loop's +filter (``deploy/joint_filter.py``) runs the rest on CPU MuJoCo data. This module
+must not write simulator state, draw throws, hold per-world state between steps or know reward
+weights: the env combines its outputs.
 
 Conventions: ``_w`` tensors are in the world frame; joint tensors are in policy order (29, the
 order of ``SceneIndex.joint_qvel``); ``gate`` (N,) bool says where a thrown ball is a threat

@@ -21,16 +21,24 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from pacman_rl.config import Config
-from pacman_rl.envs import rewards as R
-from pacman_rl.envs.rewards import fall_state
+from pacman_rl.contract import actor_layout
 from pacman_rl.envs import barriers as B
+from pacman_rl.envs import rewards as R
 from pacman_rl.envs.ball_source import BallSource
 from pacman_rl.envs.launcher import Launcher, launch_state
-from pacman_rl.contract import actor_layout
 from pacman_rl.envs.observations import Observations
 from pacman_rl.envs.perception import Perception
+from pacman_rl.envs.rewards import fall_state
 from pacman_rl.robot import g1
-from pacman_rl.rotations import projected_gravity, quat_mul, quat_to_matrix, rotate_inverse, velocity_at, yaw_of, yaw_quat
+from pacman_rl.rotations import (
+    projected_gravity,
+    quat_mul,
+    quat_to_matrix,
+    rotate_inverse,
+    velocity_at,
+    yaw_of,
+    yaw_quat,
+)
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import build_model
 from pacman_rl.switch import goto_command
@@ -149,7 +157,8 @@ class DodgeEnv(VecEnv):
         self._torso = int(mujoco.mj_name2id(self.sim.mj_model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY))
         self._torso_ipos = self.sim.body_ipos[0, self._torso].clone()
         f = lambda v: torch.tensor(v, **f32)  # noqa: E731
-        self._push_lin, self._push_ang, self._com_offset = f(rc.push_lin_vel), f(rc.push_ang_vel), f(rc.torso_com_offset)
+        self._push_lin, self._push_ang = f(rc.push_lin_vel), f(rc.push_ang_vel)
+        self._com_offset = f(rc.torso_com_offset)
 
         self.trial_open = torch.zeros(n, dtype=torch.bool, device=dev)
         """(N,) the latest throw's trial is still open (no hit, no fall, inside ``TRIAL_STEPS``)."""
@@ -421,7 +430,8 @@ class DodgeEnv(VecEnv):
     def seen_ball(self, st: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(pos_w, vel_w, live, radius) of the ball as the oracle and the projection read it
         (``env.ball_source``); where an estimate has no track: the parked ball, at rest, not live."""
-        park_w = self._park_qpos(self.home_xy, torch.full_like(self.sim.ball_radius, self.cfg.env.estimator.ball_radius))
+        park_w = self._park_qpos(self.home_xy,
+                                 torch.full_like(self.sim.ball_radius, self.cfg.env.estimator.ball_radius))
         return self.ball_source.ball(st, self.launcher.in_flight, park_w[:, :3])
 
     def _joint_cbf(self, q_target: torch.Tensor) -> B.JointCBF:

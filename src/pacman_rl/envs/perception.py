@@ -10,7 +10,6 @@ nothing of rewards or policies. The pure functions (``pool_low_percentile``, ``r
 
 from __future__ import annotations
 
-
 import mujoco
 import mujoco_warp as mjw
 import torch
@@ -22,6 +21,7 @@ from pacman_rl.contract import FRAME_H, FRAME_SIZE, FRAME_W, gimbal_target, norm
 from pacman_rl.robot import g1
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, ROBOT_COLLISION_GROUP
+
 
 @wp.kernel
 def _mask_ball_depth(
@@ -92,7 +92,8 @@ def clutter_frames(n: int, cfg: PerceptionCfg, gen: torch.Generator, device) -> 
     ys = torch.arange(FRAME_H, device=device).view(1, -1, 1)
     col = lambda v: v.view(-1, 1, 1)  # noqa: E731
     inside = (xs >= col(x0)) & (xs < col(x0 + w)) & (ys >= col(y0)) & (ys < col(y0 + h)) & col(present)
-    return torch.where(inside, col(depth).expand(-1, FRAME_H, FRAME_W), torch.full_like(inside, cfg.far, dtype=torch.float32))
+    return torch.where(inside, col(depth).expand(-1, FRAME_H, FRAME_W),
+                       torch.full_like(inside, cfg.far, dtype=torch.float32))
 
 
 class FrameStack:

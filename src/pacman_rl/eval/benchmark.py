@@ -169,7 +169,8 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
             fell |= open_ & in_window & env.last_fall & ~env.last_hit
             if on_step is not None:
                 on_step(env, step)
-            progress(start * steps + (step + 1) * len(idx), f" world-steps (throws {start + 1}–{start + len(idx)} of {n})")
+            progress(start * steps + (step + 1) * len(idx),
+                     f" world-steps (throws {start + 1}–{start + len(idx)} of {n})")
         hits += hit.cpu().tolist()
         falls += fell.cpu().tolist()
     return Result(policy.spec, "reset", hits, falls)

@@ -40,8 +40,16 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from pacman_rl.contract import (DEPTH_SLOT, FRAME_SIZE, FRAME_W, GIMBAL_TERM, ORACLE_TERMS,
-                                PROPRIO_TERMS, Slot, actor_layout)
+from pacman_rl.contract import (
+    DEPTH_SLOT,
+    FRAME_SIZE,
+    FRAME_W,
+    GIMBAL_TERM,
+    ORACLE_TERMS,
+    PROPRIO_TERMS,
+    Slot,
+    actor_layout,
+)
 from pacman_rl.motions.features import amp_feature_dim
 from pacman_rl.robot import g1
 

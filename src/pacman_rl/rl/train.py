@@ -31,7 +31,6 @@ from pathlib import Path
 import torch
 from rsl_rl.runners import OnPolicyRunner
 from rsl_rl.utils import find_nonfinite, raise_if_nonfinite
-from rsl_rl.utils.logger import Logger
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import Config, ConfigError, config_to_dict, load_config
@@ -279,7 +278,7 @@ def compact_checkpoint(saved: dict) -> dict:
         if key.endswith("optimizer_state_dict") or key in REBUILT or key in DROPPED:
             continue
         if key.endswith("_state_dict"):
-            def pack(k, v):
+            def pack(k, v, key=key):
                 if not v.is_floating_point() or _is_normaliser(k):
                     return v
                 return v.half() if key in ACTING_NETWORKS or v.dim() < 2 else _int8(v)
@@ -516,8 +515,8 @@ class PacmanRunner(OnPolicyRunner):
                 "learner": cfg.train.learner}
         there = {"task": env_saved.get("task", "dodge"), "perception": env_saved.get("perception"),
                  "barrier": env_saved.get("barrier"),
-                 "learner": ("dagger" if (train_saved.get("distill", {}) or {}).get("teacher") or train_saved.get("teacher")
-                             else train_saved.get("algorithm", "ppo"))}
+                 "learner": ("dagger" if (train_saved.get("distill", {}) or {}).get("teacher")
+                             or train_saved.get("teacher") else train_saved.get("algorithm", "ppo"))}
         for key in here:
             if there[key] is not None and there[key] != here[key]:
                 raise ValueError(f"checkpoint {path} was trained with {key} {there[key]!r}, this config has "
@@ -530,7 +529,8 @@ class PacmanRunner(OnPolicyRunner):
                 theirs = loaded[group].get(name)
                 if torch.is_tensor(mine) and torch.is_tensor(theirs) and theirs.shape != mine.shape:
                     raise ValueError(f"checkpoint {path} does not fit this config: {group.removesuffix('_state_dict')} "
-                                     f"{name} has shape {tuple(theirs.shape)} in the checkpoint, {tuple(mine.shape)} here")
+                                     f"{name} has shape {tuple(theirs.shape)} in the checkpoint, "
+                                     f"{tuple(mine.shape)} here")
 
     def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None):
         """A full checkpoint or a compact ``resume.pt`` (then without optimiser state: the

@@ -137,7 +137,7 @@ def _motor_command(
     tau = wp.clamp(tau, -limit, limit)
     ctrl[w, j] = q + (tau + kd[j] * qd) / kp[j]
     x = qd / friction_velocity
-    tanh_over_x = float(1.0)
+    tanh_over_x = float(1.0)  # noqa: UP018 -- Warp kernel: the typed constructor declares a mutable float32 local
     if wp.abs(x) >= 1.0e-4:
         tanh_over_x = wp.tanh(x) / x
     dof_damping[w, dof] = friction_viscous[j] + friction_static[j] / friction_velocity * tanh_over_x
@@ -149,9 +149,9 @@ def init_warp() -> None:
     (written straight to stderr while it loads) is dropped."""
     import os
 
-    import pacman_rl
-
     from warp._src import context
+
+    import pacman_rl
 
     if context.runtime is not None:  # initialised already
         return
