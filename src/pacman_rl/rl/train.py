@@ -462,7 +462,7 @@ class PacmanRunner(OnPolicyRunner):
             eta, until = self.deadline - time.monotonic(), "max_minutes"
         parts = [f"iteration {n}/{self.target}", f"{steps / max(iteration_s, 1e-9):,.0f} steps/s",
                  f"collect {row['collect_seconds']:.2f} s", f"learn {row['learn_seconds']:.2f} s",
-                 f"return {row['mean_reward']:.2f}"]
+                 "return –" if math.isnan(row["mean_reward"]) else f"return {row['mean_reward']:.2f}"]
         throws = int(row["throws_resolved"])
         if throws:
             parts.append(f"success {_pct(row['success_rate'])} hit {_pct(row['throw_hit_rate'])} "
