@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from pacman_rl.config import load_config
 from pacman_rl.sim.scene import SceneIndex, build_model
@@ -26,3 +27,16 @@ def model():
 @pytest.fixture(scope="session")
 def index(model):
     return SceneIndex.from_model(model)
+
+
+class LinearPolicy(torch.nn.Module):
+    """A scriptable stand-in policy for deploy tests: tanh of a fixed random (seed 0) linear map
+    of the observation, ``scale`` times a standard normal, to the 29 actions."""
+
+    def __init__(self, dim: int, scale: float):
+        super().__init__()
+        gen = torch.Generator().manual_seed(0)
+        self.weight = torch.nn.Parameter(scale * torch.randn(29, dim, generator=gen))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(obs @ self.weight.t())

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from conftest import LinearPolicy
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import load_config
@@ -22,22 +23,12 @@ from pacman_rl.deploy.unitree import G1LowLevel
 from pacman_rl.envs.launcher import seeded_throws
 
 
-class _Linear(torch.nn.Module):
-    def __init__(self, dim: int, scale: float):
-        super().__init__()
-        gen = torch.Generator().manual_seed(0)
-        self.weight = torch.nn.Parameter(scale * torch.randn(29, dim, generator=gen))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(obs @ self.weight.t())
-
-
 def _export(path, perception: str, scale: float = 0.0):
     path.mkdir(parents=True, exist_ok=True)
     cfg = load_config("base.yaml", [f"env.perception={perception}"])
     layout = actor_layout(4, perception)
     dim = max(s.stop for s in layout.values())
-    torch.jit.script(_Linear(dim, scale)).save(str(path / "policy.pt"))
+    torch.jit.script(LinearPolicy(dim, scale)).save(str(path / "policy.pt"))
     (path / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, dim, 0)))
     return path
 

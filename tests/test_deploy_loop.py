@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import cpu_config
+from conftest import LinearPolicy, cpu_config
 
 from pacman_rl.config import EnvCfg, load_config
 from pacman_rl.contract import actor_layout, policy_metadata
@@ -22,21 +22,11 @@ from pacman_rl.envs.launcher import seeded_throws
 from pacman_rl.robot import g1
 
 
-class _Linear(torch.nn.Module):
-    def __init__(self, dim: int, scale: float):
-        super().__init__()
-        gen = torch.Generator().manual_seed(0)
-        self.weight = torch.nn.Parameter(scale * torch.randn(29, dim, generator=gen))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(obs @ self.weight.t())
-
-
 def _export(tmp_path, perception: str, scale: float):
     cfg = load_config("base.yaml", [f"env.perception={perception}", "env.camera.supersample=4"])
     layout = actor_layout(4, perception)
     dim = max(s.stop for s in layout.values())
-    torch.jit.script(_Linear(dim, scale)).save(str(tmp_path / "policy.pt"))
+    torch.jit.script(LinearPolicy(dim, scale)).save(str(tmp_path / "policy.pt"))
     (tmp_path / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, dim, 0)))
     return tmp_path
 

@@ -215,7 +215,7 @@ def test_sac_resume_round_trips(tmp_path):
         alg = runner.alg
         assert runner.iterations_done == 3 and alg.num_env_steps == full["num_env_steps"] == 3 * 2
         assert alg.num_critic_updates == full["num_critic_updates"]
-        assert float(alg.log_alpha) == pytest.approx(float(full["log_alpha"]))
+        assert alg.log_alpha.item() == pytest.approx(full["log_alpha"].item())
     exact, compact = runners["latest.pt"].alg, runners["resume.pt"].alg
     with torch.no_grad():
         torch.testing.assert_close(compact.get_policy()(obs), exact.get_policy()(obs), atol=2e-3, rtol=0)
