@@ -267,6 +267,13 @@ def _int8(w: torch.Tensor) -> dict:
     return {"int8": torch.round(w / scale).to(torch.int8), "scale": scale.float()}
 
 
+def _pack(name: str, value: torch.Tensor, acting: bool):
+    """One state-dict entry in a resume file (see ``compact_checkpoint``)."""
+    if not value.is_floating_point() or _is_normaliser(name):
+        return value
+    return value.half() if acting or value.dim() < 2 else _int8(value)
+
+
 def compact_checkpoint(saved: dict) -> dict:
     """The resume file of a full checkpoint: the acting network in fp16, the other networks'
     matrices in int8 (per-row scales; vectors fp16), observation normalisers and integer buffers
@@ -278,11 +285,7 @@ def compact_checkpoint(saved: dict) -> dict:
         if key.endswith("optimizer_state_dict") or key in REBUILT or key in DROPPED:
             continue
         if key.endswith("_state_dict"):
-            def pack(k, v, key=key):
-                if not v.is_floating_point() or _is_normaliser(k):
-                    return v
-                return v.half() if key in ACTING_NETWORKS or v.dim() < 2 else _int8(v)
-            value = {k: pack(k, v) for k, v in value.items()}
+            value = {k: _pack(k, v, key in ACTING_NETWORKS) for k, v in value.items()}
         out[key] = value
     return out
 
