@@ -266,7 +266,7 @@ def test_every_g1_command_of_a_simulated_run_is_valid(exports, cell, monkeypatch
     import json
 
     sim = MujocoBackend()
-    bridge = _Bridge(sim, throw_at=50)
+    bridge = _Bridge(sim, throw_at=5)  # early: the ball meets the policy whatever an untrained policy does next
     for name, module in _fake_sdk(bridge).items():
         monkeypatch.setitem(sys.modules, name, module)
     meta = json.loads((exports[cell] / "policy.json").read_text())
