@@ -51,7 +51,7 @@ def test_camera_pose_from_the_robot_state_is_the_simulators():
         d.qpos[ix.joint_qpos[12]] = lean  # waist yaw
         d.qpos[ix.joint_qpos[14]] = lean  # waist pitch
         mujoco.mj_forward(m, d)
-        foot_z = min(d.xpos[f, 2] for f in pose.feet)
+        foot_z = min(d.xpos[f, 2] for f in pose.kinematics.feet)
         d.qpos[2] += pose.foot_height - foot_z  # the stance foot on the floor, as the robot stands
         mujoco.mj_forward(m, d)
         state = backend.read_state()

@@ -34,35 +34,23 @@ class CameraPose:
     """The head camera's world pose from one ``RobotState`` and the pelvis's xy."""
 
     def __init__(self, model=None):
-        import mujoco
+        from pacman_rl.deploy.pose import RobotKinematics
+        from pacman_rl.sim.scene import default_qpos
 
-        from pacman_rl.robot import g1
-        from pacman_rl.sim.scene import SceneIndex, build_model, default_qpos
-
-        self.mujoco = mujoco
-        self.model = model if model is not None else build_model()
-        self.data = mujoco.MjData(self.model)
-        self.index = SceneIndex.from_model(self.model)
-        self.feet = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in g1.FOOT_BODIES]
-        self.camera = self.index.camera
-        self.gimbal = self.index.gimbal_qpos
+        self.kinematics = k = RobotKinematics(model)
+        self.camera = k.index.camera
         # the foot origins' height above the floor when standing (the default stand touches it)
-        self.data.qpos[:] = default_qpos(self.model, self.index)
-        mujoco.mj_kinematics(self.model, self.data)
-        self.foot_height = float(self.data.xpos[self.feet, 2].min())
+        k.data.qpos[:] = default_qpos(k.model, k.index)
+        k.mujoco.mj_kinematics(k.model, k.data)
+        self.foot_height = float(k.data.xpos[k.feet, 2].min())
 
     def __call__(self, state: RobotState, xy, gimbal_angle: float | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(camera position (3,), camera → world rotation (3, 3), pelvis position (3,)), world, m."""
-        d, ix = self.data, self.index
-        d.qpos[ix.root_qpos] = [0.0, 0.0, 0.0, *state.quat]
-        d.qpos[ix.joint_qpos] = state.q
-        if self.gimbal is not None and gimbal_angle is not None:
-            d.qpos[self.gimbal] = gimbal_angle
-        self.mujoco.mj_kinematics(self.model, d)
-        self.mujoco.mj_camlight(self.model, d)
-        root = d.xpos[ix.root_body]
-        pelvis = np.array([float(xy[0]), float(xy[1]), self.foot_height - float(d.xpos[self.feet, 2].min() - root[2])])
+        k = self.kinematics
+        d = k.update(state, gimbal_angle, cameras=True)
+        root = d.xpos[k.index.root_body]
+        pelvis = np.array([float(xy[0]), float(xy[1]), self.foot_height - float(d.xpos[k.feet, 2].min() - root[2])])
         cam_pos = pelvis + (d.cam_xpos[self.camera] - root)
         return cam_pos, d.cam_xmat[self.camera].reshape(3, 3).copy(), pelvis
 

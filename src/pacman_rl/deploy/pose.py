@@ -48,6 +48,36 @@ class ExternalPose(PoseSource):
         return np.asarray(xy, dtype=np.float64)[:2], float(yaw)
 
 
+class RobotKinematics:
+    """CPU MuJoCo forward kinematics of the measured robot: the pelvis at the origin with the
+    IMU's attitude, the measured joint angles (and the gimbal's, where it has one). Leg odometry
+    and the estimator's camera pose both read bodies and the camera off it."""
+
+    def __init__(self, model=None):
+        import mujoco
+
+        from pacman_rl.robot import g1
+        from pacman_rl.sim.scene import SceneIndex, build_model
+
+        self.mujoco = mujoco
+        self.model = model if model is not None else build_model()
+        self.data = mujoco.MjData(self.model)
+        self.index = SceneIndex.from_model(self.model)
+        self.feet = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in g1.FOOT_BODIES]
+
+    def update(self, state: RobotState, gimbal_angle: float | None = None, cameras: bool = False):
+        """The ``MjData`` of ``state`` (body poses; camera poses with ``cameras``)."""
+        d, ix = self.data, self.index
+        d.qpos[ix.root_qpos] = [0.0, 0.0, 0.0, *state.quat]
+        d.qpos[ix.joint_qpos] = state.q
+        if ix.gimbal_qpos is not None and gimbal_angle is not None:
+            d.qpos[ix.gimbal_qpos] = gimbal_angle
+        self.mujoco.mj_kinematics(self.model, d)
+        if cameras:
+            self.mujoco.mj_camlight(self.model, d)
+        return d
+
+
 class LegOdometry(PoseSource):
     """IMU heading + stance-foot kinematics.
 
@@ -60,17 +90,8 @@ class LegOdometry(PoseSource):
     """
 
     def __init__(self, model=None, switch_margin: float = 0.01):
-        import mujoco
-
-        from pacman_rl.robot import g1
-        from pacman_rl.sim.scene import SceneIndex, build_model
-
-        self.mujoco = mujoco
-        self.model = model if model is not None else build_model()
-        self.data = mujoco.MjData(self.model)
-        self.index = SceneIndex.from_model(self.model)
-        self.feet = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in g1.FOOT_BODIES]
-        self.root = self.index.root_body
+        self.kinematics = RobotKinematics(model)
+        self.root = self.kinematics.index.root_body
         self.switch_margin = switch_margin
         self.stance = 0
         self.anchor = np.zeros(3)
@@ -79,11 +100,8 @@ class LegOdometry(PoseSource):
 
     def _foot_offsets(self, state: RobotState) -> np.ndarray:
         """(2, 3) left and right foot origin relative to the pelvis, world-aligned, m."""
-        d, ix = self.data, self.index
-        d.qpos[ix.root_qpos] = [0.0, 0.0, 0.0, *state.quat]
-        d.qpos[ix.joint_qpos] = state.q
-        self.mujoco.mj_kinematics(self.model, d)
-        return d.xpos[self.feet] - d.xpos[self.root]
+        d = self.kinematics.update(state)
+        return d.xpos[self.kinematics.feet] - d.xpos[self.root]
 
     def reset(self, state: RobotState, xy=(0.0, 0.0)) -> None:
         rel = self._foot_offsets(state)
