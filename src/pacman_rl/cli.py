@@ -51,7 +51,9 @@ def busy_cores(seconds: float = 0.25) -> float:
         return sum(values), values[3] + values[4]  # total, idle + iowait
 
     try:
-        (t0, i0), _, (t1, i1) = sample(), time.sleep(seconds), sample()
+        t0, i0 = sample()
+        time.sleep(seconds)
+        t1, i1 = sample()
         return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1))
     except (OSError, ValueError, IndexError):
         return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0

@@ -338,24 +338,20 @@ class DodgeEnv(VecEnv):
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done, curve)}
         if self.amp:
             extras["amp_next"] = self.observations.amp_features()  # s′ before auto-reset
+        first_pass = not self.final_obs  # with final_obs the pass after the reset only refills reset worlds
         if self.final_obs:  # the terminal observation first, then the reset worlds' first
             nobody = torch.zeros_like(done)
             self._update_commands(nobody)
             self._perceive(nobody)
             final = self.observations.build(self._state(), nobody)
-            self._reset(done)
-            sim.forward()
-            self._update_commands(done, tick=False)
-            self._perceive(done, advance=False)
-            self._obs = self.observations.build(self._state(), done, advance=False)
+        self._reset(done)
+        sim.forward()
+        self._update_commands(done, tick=first_pass)
+        self._perceive(done, advance=first_pass)
+        self._obs = self.observations.build(self._state(), done, advance=first_pass)
+        if self.final_obs:
             extras["final_obs"] = final.apply(lambda f, o: torch.where(nan.view(-1, *[1] * (f.dim() - 1)), o, f),
                                               self._obs)  # a NaN world bootstraps from its reset
-        else:
-            self._reset(done)
-            sim.forward()
-            self._update_commands(done)
-            self._perceive(done)
-            self._obs = self.observations.build(self._state(), done)
         return self._obs, reward, done, extras
 
     # ------------------------------------------------------------------ pieces of the step
