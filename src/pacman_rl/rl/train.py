@@ -67,10 +67,15 @@ def _ppo(cfg: Config, env) -> dict:
                  "schedule": "adaptive"}
     if env.amp:
         algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs, cfg.train.num_steps_per_env)
-    actor = _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
-        "class_name": "GaussianDistribution", "init_std": p.init_noise_std, "std_range": [p.min_action_std, 1e6]})
     return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},  # asymmetric actor-critic
-            "algorithm": algorithm, "actor": actor, "critic": _model(cfg, cfg.train.critic_hidden_dims)}
+            "algorithm": algorithm, "actor": _gaussian_actor(cfg), "critic": _model(cfg, cfg.train.critic_hidden_dims)}
+
+
+def _gaussian_actor(cfg: Config) -> dict:
+    """PPO's actor (and the DAgger student, which has its network): a Gaussian with the std floor."""
+    p = cfg.train.ppo
+    return _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
+        "class_name": "GaussianDistribution", "init_std": p.init_noise_std, "std_range": [p.min_action_std, 1e6]})
 
 
 def replay_capacity(cfg: Config, num_envs: int) -> int:
@@ -120,14 +125,11 @@ def _dagger(cfg: Config, env) -> dict:
     from pacman_rl.rl.distill import resolve_teacher
 
     d = cfg.train.distill
-    student = _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
-        "class_name": "GaussianDistribution", "init_std": cfg.train.ppo.init_noise_std,
-        "std_range": [cfg.train.ppo.min_action_std, 1e6]})
     return {"obs_groups": {"student": ["actor"], "teacher": ["teacher"]},
             "algorithm": {"class_name": "pacman_rl.rl.distill:DAgger", "num_learning_epochs": d.epochs,
                           "gradient_length": 1, "learning_rate": d.learning_rate, "max_grad_norm": d.max_grad_norm,
                           "loss_type": "mse", "mix_iterations": d.mix_iterations},
-            "student": student,
+            "student": _gaussian_actor(cfg),
             "teacher": {"class_name": "pacman_rl.rl.distill:TeacherPolicy", "path": str(resolve_teacher(d.teacher))}}
 
 
