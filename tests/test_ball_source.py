@@ -112,4 +112,4 @@ def test_pacman_eval_records_the_ball_source(tmp_path):
                            "--ball-source", "estimator", "--throws", "1", "--device", "cpu"],
                           capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
-    assert "--ball-source estimator feeds a state policy's ball terms and the +filter" in proc.stderr
+    assert "--ball-source estimator feeds a state-oracle policy's ball terms and the +filter" in proc.stderr

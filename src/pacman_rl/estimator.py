@@ -43,6 +43,14 @@ from pacman_rl.config import EstimatorCfg
 # ---------------------------------------------------------------------------- the camera
 
 
+def check_reads_ball(perception: str, ball_source: str, barrier_filter: bool, filter_flag: str) -> None:
+    """One line when the estimator is asked for where nothing reads the ball: only a state
+    policy's ball terms and the +filter (``filter_flag``: the command's flag for it) do."""
+    if ball_source == "estimator" and perception != "state" and not barrier_filter:
+        raise ValueError(f"--ball-source estimator feeds a state-oracle policy's ball terms and the +filter: this "
+                         f"{perception} policy without {filter_flag} reads neither")
+
+
 class CameraModel(NamedTuple):
     """A pinhole camera of square pixels, principal point at the image centre (MuJoCo's)."""
 

@@ -29,6 +29,7 @@ from pacman_rl.deploy.observation import ObservationBuilder
 from pacman_rl.deploy.perception_node import PerceptionNode
 from pacman_rl.deploy.pose import ExternalPose, LegOdometry, PoseSource
 from pacman_rl.envs.rewards import fall_onset
+from pacman_rl.estimator import check_reads_ball
 from pacman_rl.rotations import projected_gravity
 from pacman_rl.switch import WALK, ModeSwitch
 
@@ -116,10 +117,7 @@ class DeployLoop:
         if self.node is not None:
             self.node.warm_up(backend.camera()[0].shape)
         self.ball_source = ball_source
-        reads_ball = self.meta["perception"] == "state" or barrier_filter
-        if ball_source == "estimator" and not reads_ball:
-            raise ValueError(f"--ball-source estimator feeds a state-oracle policy's ball terms and the +filter: this "
-                             f"{self.meta['perception']} policy without --filter reads neither")
+        check_reads_ball(self.meta["perception"], ball_source, barrier_filter, "--filter")
         self.estimator: EstimatorBallSource | None = None
         """The ball from the backend's camera (``ball_source="estimator"``)."""
         if ball_source == "estimator":

@@ -21,6 +21,7 @@ from pacman_rl.config import Config, load_config
 from pacman_rl.contract import check_policy, load_policy
 from pacman_rl.envs.dodge import TRIAL_STEPS
 from pacman_rl.envs.launcher import Throws, seeded_throws
+from pacman_rl.estimator import check_reads_ball
 
 SETTLE_STEPS = 20
 """Control steps of standing before the throw (≥ 19 so the 18-steps-back depth frame is real)."""
@@ -100,9 +101,7 @@ class PolicyAdapter:
         self.barrier_filter = barrier_filter
         if ball_source not in BALL_SOURCES:
             raise ValueError(f"ball source {ball_source!r}: expected one of {', '.join(BALL_SOURCES)}")
-        if ball_source == "estimator" and self.perception != "state" and not barrier_filter:
-            raise ValueError(f"--ball-source estimator feeds a state policy's ball terms and the +filter: this "
-                             f"{self.perception} policy without --barrier-filter reads neither")
+        check_reads_ball(self.perception, ball_source, barrier_filter, "--barrier-filter")
         self.ball_source = ball_source
         """Where the state oracle's ball terms and the +filter's ball come from (``env.ball_source``)."""
         self.freeze = spec == "statue"
