@@ -84,6 +84,7 @@ done
 pack
 for n in "${names[@]}"; do
   [[ -f $runs/$n/export/policy.pt ]] || continue
+  grep -q '"perception": "none"' "$runs/$n/export/policy.json" && continue  # a walk policy: no throws to dodge
   PYTHONPATH="$PWD/${src[$n]}:$base_path" $py -m pacman_rl eval --policy "$runs/$n/export" --throws 100 --seed 0 \
     --regime reset --device "${EVAL_DEVICE:-cuda}" --out "$runs/$n/eval" 2>&1 | tail -1 | sed "s/^/eval $n: /"
 done
