@@ -65,7 +65,7 @@ def main(argv=None) -> None:
                 if key != "success_rate":
                     line[0].set_color(ax.lines[-2 if key == "throw_hit_rate" else -3].get_color())
     axes[0].set_xlabel("env steps (millions)")
-    axes[1].set_xlabel("wall-clock minutes of the run (GPU)")
+    axes[1].set_xlabel("wall-clock minutes of the run")
     axes[0].set_ylabel("% of the throws resolved per iteration")
     for ax in axes:
         ax.set_ylim(0, 100)
