@@ -29,6 +29,11 @@ BALL_GROUP = 1
 ROBOT_COLLISION_GROUP = 3
 BALL_MAX_RADIUS = 0.125
 """The compiled ball radius: the largest drawn, so the broadphase bounds cover every world's ball."""
+SCENE_EXTENT = 3.5
+"""``mjStatistic.extent`` of the scene, m (the robot and its parked ball 3 m away). Set, not left to
+the compiler, which takes it from every geom's bounds, visual meshes included: MuJoCo-Warp's
+renderer starts its rays at the near plane ``vis.map.znear · extent``, so the depth frames would
+otherwise move (by float rounding) with the visual meshes."""
 
 
 class AssetError(FileNotFoundError):
@@ -61,6 +66,7 @@ def build_spec(cfg: SimCfg, gimbal: bool = False, xml: Path = g1.G1_XML) -> mujo
     opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     opt.iterations = cfg.solver_iterations
     opt.ls_iterations = cfg.ls_iterations
+    spec.stat.extent = SCENE_EXTENT
 
     # Actuated joints: armature, damping and one position servo each, in policy order. With the motor
     # model the damping is its viscous friction Fd; the simulators raise it per substep to
