@@ -137,29 +137,61 @@ class _Replay(RobotBackend):
         pass
 
 
-def test_loop_and_benchmark_switch_the_same_way_on_the_same_states(exports):
+@pytest.mark.parametrize("handover", ["station", "throw"])
+def test_loop_and_benchmark_switch_the_same_way_on_the_same_states(exports, handover):
     """A throw (live for 40 steps) knocks the robot 0.6 m aside; it walks back. The deploy loop,
     fed these poses and ball flags, changes mode exactly where the switch the deployment regime
-    calls does."""
+    calls does, and acts with the mode of the step (the switch decides before the action)."""
     n = 200
     live = [10 <= k < 50 for k in range(n)]
     away = np.clip((np.arange(n) - 40) / 20, 0, 1) - np.clip((np.arange(n) - 90) / 60, 0, 1)
     poses = [((0.6 * a, 0.0), 0.1 * a) for a in away]
-    switch = ModeSwitch(1, 0.02)
-    expect = []
+    switch = ModeSwitch(1, 0.02, handover=handover)
+    expect, weights = [], []
     for k in range(n):
         pos = torch.tensor([poses[k][0]], dtype=torch.float32)
         mode = switch.update(torch.tensor([live[k]]), pos, torch.tensor([poses[k][1]], dtype=torch.float32),
                              torch.zeros(1, 2), torch.zeros(1))
         expect.append("walk" if int(mode[0]) == WALK else "dodge")
-    loop = DeployLoop(exports["link_cbf_state"], _Replay(poses, live), exports["walk"], realtime=False)
+        switch.mix(torch.ones(1, 29), torch.zeros(1, 29))
+        weights.append(float(switch.weight[0]))
+    loop = DeployLoop(exports["link_cbf_state"], _Replay(poses, live), exports["walk"], realtime=False,
+                      handover=handover)
     for _ in range(n):
         loop.step()
-    assert loop.stats.modes == expect
-    assert "walk" in expect and expect[-1] == "dodge" and loop.stats.switches == 2
-    first_walk = expect.index("walk")
+    assert loop.stats.modes == expect and loop.stats.blend == pytest.approx(weights)
+    first_walk = expect.index("walk", 11)
     assert first_walk == 50 + 25 - 1  # 0.5 s after the ball stopped being live
+    if handover == "station":
+        assert expect[:10] == ["dodge"] * 10 and expect[-1] == "dodge" and loop.stats.switches == 2
+    else:  # the walk policy holds the robot until the throw, then again once it has passed
+        assert expect[:10] == ["walk"] * 10 and expect[10:first_walk] == ["dodge"] * (first_walk - 10)
+        assert weights[:10] == [0.0] * 10 and weights[10] == 1.0  # no blend at the hand-over
+        assert expect[-1] == "walk" and loop.stats.switches == 2
     assert DODGE == 0  # the benchmark's phases key on these values
+
+
+def test_throw_handover_walks_back_then_holds_a_zero_command():
+    """Under ``throw`` the walk policy is commanded toward the station, then zero once there, until
+    it drifts away again; a ball hands over at once; station mode never zeroes a walk command."""
+    switch = ModeSwitch(1, 0.02, handover="throw")
+    home, home_yaw, no_ball = torch.zeros(1, 2), torch.zeros(1), torch.tensor([False])
+    away = torch.tensor([[0.8, 0.0]])
+    switch.update(no_ball, away, torch.zeros(1), home, home_yaw)
+    assert int(switch.mode[0]) == WALK and switch.command(away, torch.zeros(1), home, home_yaw)[0, 0] < -0.3
+    near = torch.tensor([[0.05, 0.0]])
+    for _ in range(3):  # still for a few steps at the station: arrived
+        switch.update(no_ball, near, torch.zeros(1), home, home_yaw)
+    assert bool(switch.arrived[0]) and switch.command(near, torch.zeros(1), home, home_yaw).abs().max() == 0
+    drift = torch.tensor([[0.2, 0.0]])  # within 2 x the tolerance: keeps holding
+    switch.update(no_ball, drift, torch.zeros(1), home, home_yaw)
+    assert bool(switch.arrived[0])
+    switch.update(no_ball, torch.tensor([[0.4, 0.0]]), torch.zeros(1), home, home_yaw)
+    assert not bool(switch.arrived[0])  # drifted off: walks back again
+    switch.update(torch.tensor([True]), near, torch.zeros(1), home, home_yaw)
+    assert int(switch.mode[0]) == DODGE and float(switch.weight[0]) == 1.0 and not bool(switch.arrived[0])
+    with pytest.raises(ValueError, match="handover 'blend'"):
+        ModeSwitch(1, 0.02, handover="blend")
 
 
 # ---------------------------------------------------------------------------- no simulator on the robot

@@ -154,3 +154,52 @@ def test_regime_both_needs_the_grid(capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err == "error: --regime both needs --grid; evaluate one policy with --regime reset or deployment"
+
+
+class _Const(torch.nn.Module):
+    """The same action for every observation."""
+
+    def __init__(self, value: float):
+        super().__init__()
+        self.register_buffer("action", torch.full((29,), value))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.action.expand(obs.shape[0], 29) + 0.0 * obs[:, :1]
+
+
+def test_throw_handover_walk_until_the_throw_then_the_dodge_policy_alone(tmp_path):
+    """The paper's protocol: the walk policy acts on every step before each throw, the dodge policy
+    on every step of its trial from the throw's own step on, with no blend, and the dodge policy's
+    first observation of each throw holds the walk policy's last actions."""
+    from pacman_rl.eval.benchmark import SETTLE_DEPLOY_STEPS, PolicyAdapter, run_deployment_regime
+
+    for name in ("dodge", "walk"):
+        (tmp_path / name).mkdir()
+    _export(_Const(0.05), tmp_path / "dodge")
+    torch.jit.script(_Const(-0.05)).save(str(tmp_path / "walk" / "policy.pt"))
+    (tmp_path / "walk" / "policy.json").write_text(
+        json.dumps(policy_metadata(load_config("walk.yaml"), actor_layout(4, "none"), 384, 0)))
+    seen = []
+
+    class _Recording(PolicyAdapter):  # the dodge policy, keeping every observation it is given
+        def __call__(self, obs):
+            seen.append(obs[0].clone())
+            return super().__call__(obs)
+
+    dodge = _Recording(str(tmp_path / "dodge" / "policy.pt"))
+    log = []
+    result = run_deployment_regime(dodge, PolicyAdapter(str(tmp_path / "walk" / "policy.pt"), "none"), worlds=1,
+                                   rounds=2, device="cpu", walk_max_steps=25, log=log, handover="throw")
+    assert result.n == 2 and result.extra["handover"] == "throw"
+    live = [entry[0] for entry in log]
+    weight = [entry[4] for entry in log]
+    launches = [i for i in range(1, len(log)) if live[i] and not live[i - 1]]
+    assert len(launches) == 2 and not live[0]
+    assert weight[: launches[0]] == [0.0] * launches[0]  # from the start: the walk policy alone
+    last_action = actor_layout(4, "state")["last_action"]
+    for k in launches:
+        assert weight[k - SETTLE_DEPLOY_STEPS : k] == [0.0] * SETTLE_DEPLOY_STEPS  # the walk policy's 1 s hold
+        trial_end = k + live[k:].index(False) if False in live[k:] else len(log)
+        assert weight[k:trial_end] == [1.0] * (trial_end - k)  # the dodge policy alone from the throw's step
+        first = seen[k][last_action.start : last_action.stop]
+        assert torch.allclose(first, torch.full_like(first, -0.05))  # 4 frames of the walk policy's actions

@@ -162,6 +162,10 @@ def eval_main(argv=None) -> None:
                     help="observation to feed (default: the policy.json's, or state)")
     ap.add_argument("--walk-policy", default=None, help="deployment regime: export of configs/walk.yaml")
     ap.add_argument("--rounds", type=_positive_int, default=12, help="deployment regime: throws per world")
+    ap.add_argument("--handover", default="throw", choices=["throw", "station"],
+                    help="deployment regime: when the dodge policy takes over (throw: at the throw, from the walk "
+                         "policy holding the robot at its station, no blend, the paper's protocol; station: once "
+                         "back at the station, standing until the throw)")
     ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun recording of the first throws")
     ap.add_argument("--record-throws", type=int, default=4, help="how many throws --record keeps")
     ap.add_argument("--jobs", type=int, default=1, help="--grid: entries evaluated at once (worker processes)")
@@ -178,7 +182,8 @@ def eval_main(argv=None) -> None:
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
-                     regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source)
+                     regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source,
+                     handover=args.handover)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
 
@@ -189,7 +194,7 @@ def eval_main(argv=None) -> None:
                   "PATH/policy.pt to evaluate a trained policy", flush=True)
         result = evaluate(args.policy or "statue", args.throws, args.seed, args.regime or "reset", args.device,
                           args.num_envs, args.out, args.perception, args.barrier_filter, args.walk_policy,
-                          args.rounds, args.record, args.record_throws, args.ball_source)
+                          args.rounds, args.record, args.record_throws, args.ball_source, args.handover)
         print(result.summary())
 
     _run(run, ap.parse_args(argv))
@@ -214,6 +219,10 @@ def play_main(argv=None) -> None:
                          "(estimator.py)")
     ap.add_argument("--filter", "--barrier-filter", dest="barrier_filter", action="store_true",
                     help="+filter: send the Joint-CBF projection of each target (needs a ball: --ball-source)")
+    ap.add_argument("--handover", default="throw", choices=["throw", "station"],
+                    help="with --walk-policy: the walk policy keeps the robot until a throw is detected, then the "
+                         "dodge policy takes over at once (throw, the paper's), or the dodge policy takes over once "
+                         "back at the station (station)")
     ap.add_argument("--record", default=None, metavar="OUT.rrd",
                     help="rerun log of targets, depth, mode, gates (and the true and estimated ball)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
@@ -247,7 +256,7 @@ def play_main(argv=None) -> None:
 
             recorder = LoopRecorder(args.record)
         loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder,
-                          ball_source=args.ball_source, barrier_filter=args.barrier_filter)
+                          ball_source=args.ball_source, barrier_filter=args.barrier_filter, handover=args.handover)
         times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary())

@@ -2,9 +2,10 @@
 
 Owns the body-frame twist command toward a station (``goto_command``: the training env's
 walk-home worlds, the deployment regime and the deploy loop), the station test (one set of
-tolerances), the "ball passed" test, and the 0.5 s joint-target blend between the two policies
-(``ModeSwitch``, batched over N robots: the benchmark's worlds, or the one robot of the deploy
-loop). Pure torch; it must not import the simulator, so the robot's computer runs it.
+tolerances), the "ball passed" test, the hand-over rule (``HANDOVERS``) and the 0.5 s joint-target
+blend between the two policies (``ModeSwitch``, batched over N robots: the benchmark's worlds, or
+the one robot of the deploy loop). Pure torch; it must not import the simulator, so the robot's
+computer runs it.
 """
 
 from __future__ import annotations
@@ -27,6 +28,17 @@ GOTO_GAIN, GOTO_HEADING_GAIN, GOTO_LIMITS = 1.0, 1.5, (0.5, 0.3, 0.8)
 """The go-to controller of the walk policy between throws: gains (1/s) and per-axis limits
 (m/s, m/s, rad/s) inside the walk policy's command range."""
 DODGE, WALK = 0, 1
+HANDOVERS = ("throw", "station")
+"""When the dodge policy takes over from the walk policy:
+
+- ``throw`` (the paper's deployment protocol, SPEC §10): the walk policy keeps the robot between
+  throws — it walks back to the station, then holds a zero command there — and the dodge policy
+  takes over at the step a throw is detected, with no blend, its observation history still
+  holding the walk policy's actions and stance;
+- ``station``: the dodge policy takes over (blended over ``BLEND_S``) as soon as the robot is back
+  at its station, and stands there until the next throw (kinder to the dodge policy).
+
+Either way the walk policy takes over once the throw has passed (``PASSED_S``), blended."""
 
 
 def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,
@@ -58,23 +70,42 @@ def at_home(pos_xy: torch.Tensor, yaw: torch.Tensor, speed: torch.Tensor, home_x
 class ModeSwitch:
     """Which policy drives each of N robots, and the blend of their joint targets.
 
-    ``update`` once per control step with the base pose: dodge → walk once a throw has passed (a
-    ball was live and has not been for ``PASSED_S``) and the robot is away from its station; walk →
-    dodge once it is at the station (``at_home``, the speed taken from the pose's change since the
-    last update, so any pose source will do). ``force`` sets modes from outside (a protocol's
-    time-out), ``teleported`` forgets the last pose (a respawn).
-    ``mix`` moves each robot's dodge weight toward its mode by ``dt / BLEND_S`` per step and
-    combines two action batches with it.
+    ``update`` once per control step, before acting, with the base pose and whether a ball is live
+    (or seen): dodge → walk once a throw has passed (a ball was live and has not been for
+    ``PASSED_S``) and, under ``station``, the robot is away from its station. Walk → dodge: under
+    ``throw`` at the first step a ball is live, at full weight at once; under ``station`` once the
+    robot is at the station (``at_home``, the speed taken from the pose's change since the last
+    update, so any pose source will do). Under ``throw`` the walk policy's command is zero once it
+    has reached the station (``arrived``, kept until it drifts ``2 ×`` the tolerances away).
+    ``force`` sets modes from outside (a protocol's time-out), ``restart`` and ``teleported`` start
+    robots over and forget their last pose (a respawn). ``mix`` moves each robot's dodge weight
+    toward its mode by ``dt / BLEND_S`` per step and combines two action batches with it.
     """
 
-    def __init__(self, n: int, dt: float, device="cpu"):
+    def __init__(self, n: int, dt: float, device="cpu", handover: str = "station"):
+        if handover not in HANDOVERS:
+            raise ValueError(f"handover {handover!r}: expected one of {', '.join(HANDOVERS)}")
         self.dt = dt
-        self.mode = torch.full((n,), DODGE, dtype=torch.long, device=device)
-        self.weight = torch.ones(n, device=device)
+        self.handover = handover
+        self.start = WALK if handover == "throw" else DODGE
+        """The mode a robot starts in (and restarts in after a respawn): the policy that holds the station."""
+        self.mode = torch.full((n,), self.start, dtype=torch.long, device=device)
+        self.weight = torch.full((n,), float(self.start == DODGE), device=device)
         """(N,) weight of the dodge policy's action (1: dodge alone, 0: walk alone)."""
         self.since_ball = torch.zeros(n, device=device)
         self.seen_ball = torch.zeros(n, dtype=torch.bool, device=device)
+        self.arrived = torch.zeros(n, dtype=torch.bool, device=device)
+        """(N,) ``throw``: the walk policy has reached the station since it took over (zero command)."""
         self.last_xy: torch.Tensor | None = None
+
+    def restart(self, mask: torch.Tensor) -> None:
+        """The robots of ``mask`` (N,) start over at their station (a respawn): in the starting mode
+        at full weight, no ball seen."""
+        self.mode = torch.where(mask, self.start, self.mode)
+        self.weight = torch.where(mask, float(self.start == DODGE), self.weight)
+        self.since_ball = torch.where(mask, 0.0, self.since_ball)
+        self.seen_ball &= ~mask
+        self.arrived &= ~mask
 
     def teleported(self, mask: torch.Tensor, pos_xy: torch.Tensor) -> None:
         """The robots of ``mask`` were moved to ``pos_xy`` (N, 2) between steps: no speed from it."""
@@ -83,7 +114,7 @@ class ModeSwitch:
 
     def update(self, ball_live: torch.Tensor, pos_xy: torch.Tensor, yaw: torch.Tensor,
                home_xy: torch.Tensor, home_yaw: torch.Tensor) -> torch.Tensor:
-        """(N,) the mode after this step's state; see the class docstring for the rules."""
+        """(N,) the mode for this step's action; see the class docstring for the rules."""
         speed = (torch.zeros_like(yaw) if self.last_xy is None
                  else (pos_xy - self.last_xy).norm(dim=-1) / self.dt)
         self.last_xy = pos_xy.clone()
@@ -91,10 +122,19 @@ class ModeSwitch:
         self.seen_ball |= ball_live
         passed = self.seen_ball & ~ball_live & (self.since_ball >= PASSED_S - 1e-9)
         home = at_home(pos_xy, yaw, speed, home_xy, home_yaw)
-        to_walk = (self.mode == DODGE) & passed
-        to_dodge = (self.mode == WALK) & home
-        self.seen_ball &= ~to_walk
-        self.mode = torch.where(to_walk & ~home, WALK, torch.where(to_dodge, DODGE, self.mode))
+        if self.handover == "throw":
+            to_walk = (self.mode == DODGE) & passed
+            to_dodge = (self.mode == WALK) & ball_live
+            self.weight = torch.where(to_dodge, torch.ones_like(self.weight), self.weight)  # no blend
+            dyaw = torch.atan2(torch.sin(yaw - home_yaw), torch.cos(yaw - home_yaw)).abs()
+            drifted = ((pos_xy - home_xy).norm(dim=-1) > 2 * HOME_POS) | (dyaw > 2 * HOME_YAW)
+            walking = (self.mode == WALK) & ~to_dodge
+            self.arrived = walking & ((self.arrived & ~drifted) | home)
+        else:
+            to_walk = (self.mode == DODGE) & passed & ~home
+            to_dodge = (self.mode == WALK) & home
+        self.seen_ball &= ~((self.mode == DODGE) & passed)
+        self.mode = torch.where(to_walk, WALK, torch.where(to_dodge, DODGE, self.mode))
         return self.mode
 
     def force(self, mask: torch.Tensor, mode: int) -> None:
@@ -103,9 +143,11 @@ class ModeSwitch:
 
     def command(self, pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor,
                 home_yaw: torch.Tensor) -> torch.Tensor:
-        """(N, 3) the walk policy's command: toward the station while walking, zero while dodging."""
+        """(N, 3) the walk policy's command: toward the station while walking (under ``throw``
+        zero once it has arrived), zero while dodging."""
         cmd = goto_command(pos_xy, yaw, home_xy, home_yaw)
-        return torch.where((self.mode == WALK).unsqueeze(-1), cmd, torch.zeros_like(cmd))
+        walking = (self.mode == WALK) & ~self.arrived
+        return torch.where(walking.unsqueeze(-1), cmd, torch.zeros_like(cmd))
 
     def mix(self, a_dodge: torch.Tensor, a_walk: torch.Tensor) -> torch.Tensor:
         """(N, 29) this step's action: the weights move one step toward each robot's mode first."""

@@ -98,7 +98,7 @@ class DeployLoop:
     def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None,
                  pose_source: PoseSource | None = None, clock=time.perf_counter, sleep=time.sleep,
                  ball_source: str = "truth", estimator_cfg: EstimatorCfg | None = None,
-                 barrier_filter: bool = False):
+                 barrier_filter: bool = False, handover: str = "throw"):
         self.dodge = _Policy(policy)
         self.walk = _Policy(walk_policy) if walk_policy is not None else None
         self.backend = backend
@@ -129,7 +129,9 @@ class DeployLoop:
         self.pose = pose_source or (ExternalPose(backend.base_pose) if BASE_POSE in caps else LegOdometry())
         self.true_ball = None
         """The backend's ball state read this step (for recordings; None where it has none)."""
-        self.switch = ModeSwitch(1, self.dt)
+        self.switch = ModeSwitch(1, self.dt, handover=handover)
+        """Walk ↔ dodge (with a walk policy): by default the paper's hand-over, the walk policy
+        keeping the robot until a throw is detected (``switch.HANDOVERS``)."""
         self.stats = LoopStats(filter_acting=0 if self.filter is not None else None)
         self.last_action = np.zeros(len(self.dodge.default))
         self.last_target: np.ndarray | None = None
@@ -192,14 +194,19 @@ class DeployLoop:
         else:
             ball = self.backend.ball_state() if BALL_STATE in caps else None
             self.true_ball = ball
+        if walking:  # who acts now: the switch decides from this step's pose and ball (switch.HANDOVERS)
+            t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1)  # noqa: E731
+            pos, yaw_t = t(xy), torch.tensor([yaw], dtype=torch.float32)
+            home, home_yaw = t(self.home_xy), torch.tensor([self.home_yaw], dtype=torch.float32)
+            before = int(self.switch.mode[0])
+            live = ball.live if ball is not None else bool(self.last_report is not None and self.last_report.accepted)
+            self.switch.update(torch.tensor([live]), pos, yaw_t, home, home_yaw)
+            self.stats.switches += int(self.switch.mode[0]) != before
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
         obs = build(self._terms(state, np.zeros(3), self.dodge, ball), frame)
         a_dodge = self.dodge.act(obs)
         action = a_dodge
         if walking:
-            t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1)  # noqa: E731
-            pos, yaw_t = t(xy), torch.tensor([yaw], dtype=torch.float32)
-            home, home_yaw = t(self.home_xy), torch.tensor([self.home_yaw], dtype=torch.float32)
             command = self.switch.command(pos, yaw_t, home, home_yaw)[0].double().numpy()
             walk_obs = (self.walk.builder.push if self._started else self.walk.builder.reset)(
                 self._terms(state, command, self.walk, ball))
@@ -216,11 +223,6 @@ class DeployLoop:
         self.backend.send_targets(sent)
         self.last_target = sent
         self.last_action = action
-        if walking:
-            before = int(self.switch.mode[0])
-            live = ball.live if ball is not None else bool(self.last_report is not None and self.last_report.accepted)
-            self.switch.update(torch.tensor([live]), pos, yaw_t, home, home_yaw)
-            self.stats.switches += int(self.switch.mode[0]) != before
         self._account(latency, late, sent, obs, a_dodge, frame)
         if self.realtime and latency < self.dt:
             self.sleep(self.dt - latency)

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from pacman_rl.config import Config, load_config
-from pacman_rl.contract import check_policy, load_policy
+from pacman_rl.contract import PROPRIO_TERMS, check_policy, load_policy
 from pacman_rl.envs.dodge import TRIAL_STEPS
 from pacman_rl.envs.launcher import Throws, seeded_throws
 from pacman_rl.estimator import check_reads_ball
@@ -178,7 +178,8 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
 WALK_MAX_STEPS = 250
 """Deployment regime: at most 5 s of walking back to the station between throws."""
 SETTLE_DEPLOY_STEPS = 50
-"""Deployment regime: 1 s of standing under the dodge policy before each throw."""
+"""Deployment regime: 1 s at the station before each throw (``throw``: the walk policy holding a
+zero command; ``station``: the dodge policy standing)."""
 
 
 def deployment_throws(worlds: int, rounds: int, seed: int) -> Throws:
@@ -205,15 +206,18 @@ def deployment_worlds(throws_n: int, rounds: int) -> int:
 
 def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int, rounds: int = 12,
                           device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS,
-                          log: list | None = None) -> Result:
-    """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN; after each
-    120-step trial the walk ↔ dodge switch of the deploy loop (``switch.ModeSwitch``: the throw has
-    passed 0.5 s after the trial window, then the walk policy under the go-to controller until the
-    robot is at its station, at most 5 s), then 1 s of standing under the dodge policy, the throw,
-    the next trial; joint targets blend over 0.5 s. A hit does not end the episode; a fall respawns
-    the robot at its station. Trial outcomes per throw; falls outside trials counted apart.
-    ``log``: where given, one ``(ball_live, pos_xy, yaw, mode)`` tuple of world 0 is appended per
-    step (the switch's inputs and output, for replay against the deploy loop)."""
+                          log: list | None = None, handover: str = "throw") -> Result:
+    """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN, each with a
+    120-step trial, the walk ↔ dodge switch of the deploy loop (``switch.ModeSwitch``) deciding who
+    acts: the throw has passed 0.5 s after the trial window, then the walk policy walks the robot
+    back to its station under the go-to controller (at most 5 s), then 1 s at the station, then the
+    next throw. ``handover`` (``switch.HANDOVERS``): ``throw`` (the paper's): the walk policy holds
+    a zero command for that 1 s and the dodge policy takes over at the throw's step, no blend;
+    ``station``: the dodge policy takes over at the station (0.5 s blend) and stands for that 1 s.
+    A hit does not end the episode; a fall respawns the robot at its station. Trial outcomes per
+    throw; falls outside trials counted apart. ``log``: where given, one ``(ball_live, pos_xy, yaw,
+    mode, acted)`` tuple of world 0 is appended per step: the switch's inputs and output, and the
+    dodge policy's weight in the executed action."""
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.switch import DODGE, PASSED_S, WALK, ModeSwitch
 
@@ -223,14 +227,16 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     env = DodgeEnv(cfg, cuda_graph=False)
     env.terminate_on_hit = False
     dodge.check_input(env.num_actor_obs)
-    walk.check_input(384)
+    walk_dim = cfg.env.history * sum(d for _, d in PROPRIO_TERMS)  # the walk policy's inputs lead every layout
+    walk.check_input(walk_dim)
     dev, n = env.device, worlds
     plan = deployment_throws(worlds, rounds, seed).to(dev)
     SETTLE, TRIAL, BETWEEN, DONE = 0, 1, 2, 3
     phase = torch.full((n,), SETTLE, device=dev)  # the first throw starts from a clean stand
     timer = torch.zeros(n, dtype=torch.long, device=dev)
     walked = torch.zeros(n, dtype=torch.long, device=dev)
-    switch = ModeSwitch(n, env.dt, dev)
+    switch = ModeSwitch(n, env.dt, dev, handover=handover)
+    throw = handover == "throw"
     round_ = torch.zeros(n, dtype=torch.long, device=dev)
     hit_log = torch.zeros(n, rounds, dtype=torch.bool, device=dev)
     fall_log = torch.zeros_like(hit_log)
@@ -238,15 +244,19 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     home_xy, home_yaw = env.home_xy.clone(), torch.zeros(n, device=dev)
     rows = torch.arange(n, device=dev)
     obs = env.get_observations()["actor"]
-    max_steps = rounds * (walk_max_steps + SETTLE_DEPLOY_STEPS + TRIAL_STEPS) + 10
+    st = env._state()
+    switch.update(phase == TRIAL, st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw)
+    max_steps = rounds * (walk_max_steps + SETTLE_DEPLOY_STEPS + TRIAL_STEPS + 30) + 10
     progress = Progress("deployment regime", n * rounds)
     for _ in range(max_steps):
         if (phase == DONE).all():
             break
         progress(int(round_.sum()), " throws")
-        st = env._state()
         env.commands.copy_(switch.command(st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw))
-        actions = switch.mix(dodge(obs), walk(obs[:, :384]))
+        actions = switch.mix(dodge(obs), walk(obs[:, :walk_dim]))
+        if log is not None:
+            log.append((bool(phase[0] == TRIAL), st["pelvis_pos_w"][0, :2].tolist(), float(st["yaw"][0]),
+                        int(switch.mode[0]), float(switch.weight[0])))
         obs_td, _, done, _ = env.step(actions)
         obs = obs_td["actor"]
         timer += 1
@@ -256,19 +266,16 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
         fall_log[rows, k] |= in_trial & env.last_fall
         # a fall ends the world's episode (respawn), so each fall flag is one fall (rewards.fall_onset)
         recovery_falls += (~in_trial & (phase != DONE) & env.last_fall).long()
-        # the switch sees the trial window as the live ball; it decides when to walk and when home
         st = env._state()
         pos = st["pelvis_pos_w"][:, :2]
         walked += (switch.mode == WALK).long()
-        switch.force((switch.mode == WALK) & (walked >= walk_max_steps), DODGE)  # at most 5 s of walking
-        switch.teleported(done, pos)  # respawned at the station
-        mode = switch.update(in_trial, pos, st["yaw"], home_xy, home_yaw)
-        if log is not None:
-            log.append((bool(in_trial[0]), pos[0].tolist(), float(st["yaw"][0]), int(mode[0])))
         settle_over = (phase == SETTLE) & (timer >= SETTLE_DEPLOY_STEPS)
         trial_over = in_trial & ((timer >= TRIAL_STEPS) | fall_log[rows, k])
-        between_over = (phase == BETWEEN) & (mode == DODGE) & (switch.since_ball >= PASSED_S - 1e-9)
-        if settle_over.any():
+        if throw:  # back at the station (or out of walking time): the walk policy's 1 s hold begins
+            between_over = (phase == BETWEEN) & (switch.mode == WALK) & (switch.arrived | (walked >= walk_max_steps))
+        else:
+            between_over = (phase == BETWEEN) & (switch.mode == DODGE) & (switch.since_ball >= PASSED_S - 1e-9)
+        if settle_over.any():  # the throw, fired between steps: the next step is its first
             env.launch(settle_over, plan.index((rows, k)))
         round_ += trial_over.long()
         finished = trial_over & (round_ >= rounds)
@@ -278,26 +285,36 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
         new_phase = torch.where(finished, DONE, new_phase)
         respawned = done & (new_phase == BETWEEN)  # a fall between throws: back at the station
         new_phase = torch.where(respawned, SETTLE, new_phase)
-        switch.force(respawned, DODGE)
         timer = torch.where(new_phase != phase, torch.zeros_like(timer), timer)
         walked = torch.where(new_phase != phase, torch.zeros_like(walked), walked)
         phase = new_phase
+        # the switch decides who acts at the next step, from the state reached and the ball: under
+        # ``throw`` the step a throw is fired is the dodge policy's first
+        switch.teleported(done, pos)
+        switch.restart(done)  # respawned at the station: under the policy that holds it
+        switch.update(phase == TRIAL, pos, st["yaw"], home_xy, home_yaw)
+        if throw:  # out of walking time, or respawned: the hold at the station begins regardless
+            switch.arrived |= (phase == SETTLE) & (switch.mode == WALK)
+        else:
+            switch.force((switch.mode == WALK) & (walked >= walk_max_steps), DODGE)  # at most 5 s of walking
     hits = hit_log.flatten().cpu().tolist()
     falls = (fall_log & ~hit_log).flatten().cpu().tolist()
-    return Result(dodge.spec, "deployment", hits, falls, extra={"recovery_falls": int(recovery_falls.sum())})
+    return Result(dodge.spec, "deployment", hits, falls,
+                  extra={"recovery_falls": int(recovery_falls.sum()), "handover": handover})
 
 
 def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str = "reset", device: str = "auto",
              num_envs: int | None = None, out: str | None = None, perception: str | None = None,
              barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12,
-             record: str | None = None, record_throws: int = 4, ball_source: str = "truth") -> Result:
+             record: str | None = None, record_throws: int = 4, ball_source: str = "truth",
+             handover: str = "throw") -> Result:
     policy = PolicyAdapter(policy_spec, perception, barrier_filter, ball_source)
     throws = seeded_throws(throws_n, seed)
     if regime == "deployment":
         if walk_policy is None:
             raise ValueError("--regime deployment needs --walk-policy (an export of configs/walk.yaml)")
         result = run_deployment_regime(policy, PolicyAdapter(walk_policy, "none"), deployment_worlds(throws_n, rounds),
-                                       rounds, device, seed)
+                                       rounds, device, seed, handover=handover)
     else:
         from pacman_rl.viz.record import ClearanceTrace, RerunRecorder, chain
 
@@ -318,7 +335,9 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
         payload = {"policy": policy_spec, "regime": regime, "perception": policy.perception,
-                   "barrier_filter": barrier_filter, "ball_source": ball_source, "hits": result.hits,
+                   "barrier_filter": barrier_filter, "ball_source": ball_source,
+                   **({"handover": handover, "walk_policy": walk_policy} if regime == "deployment" else {}),
+                   "hits": result.hits,
                    "falls": result.falls, "summary": result.summary()}
         tmp = out_dir / "result.json.tmp"
         tmp.write_text(json.dumps(payload, indent=1))
@@ -360,7 +379,7 @@ def find_walk_policy(runs_dir: str | Path) -> Path | None:
 
 def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
              num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12,
-             jobs: int = 1, ball_source: str = "truth") -> list[dict]:
+             jobs: int = 1, ball_source: str = "truth", handover: str = "throw") -> list[dict]:
     """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
 
     The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml).
@@ -368,7 +387,8 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     ``ball_source`` applies to the entries that read the ball (state cells, +filter entries); the
     camera cells without the filter read no ball and run as they are (each row records its source).
     The input is checked before anything runs, and ``out`` is written only once every row is in,
-    so a grid that fails leaves nothing behind."""
+    so a grid that fails leaves nothing behind. ``handover``: the deployment regime's
+    (``switch.HANDOVERS``), recorded in every deployment row."""
     if not Path(runs_dir).is_dir():
         raise FileNotFoundError(f"no such folder: {runs_dir} (--grid takes the folder that holds the training runs)")
     cells = find_cells(runs_dir)
@@ -389,7 +409,7 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     for i, entry in enumerate(entries):
         entry["label"] = f"grid entry {i + 1}/{len(entries)}"
     run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
-                            rounds=rounds, walk_path=str(walk_path) if walk_path else None)
+                            rounds=rounds, walk_path=str(walk_path) if walk_path else None, handover=handover)
     if jobs > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -415,14 +435,14 @@ def _grid_worker_init(jobs: int) -> None:
 
 
 def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: int | None, rounds: int,
-                walk_path: str | None) -> dict:
+                walk_path: str | None, handover: str = "throw") -> dict:
     """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
     print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry['perception']} {entry['barrier']} ...",
           flush=True)
     policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"], entry.get("ball_source", "truth"))
     if entry["regime"] == "deployment":
         res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), deployment_worlds(len(throws), rounds),
-                                    rounds, device, seed)
+                                    rounds, device, seed, handover=handover)
     else:
         res = run_reset_regime(policy, throws, device, num_envs, seed)
     lo, hi = wilson_interval(res.successes, res.n)
@@ -431,7 +451,8 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
                 policy=entry["policy"], ball_source=policy.ball_source, successes=res.successes, throws=res.n,
                 falls=sum(res.falls),
                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
-                fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0))
+                fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0),
+                handover=res.extra.get("handover", ""))
 
 
 def _write_csv(rows: list[dict], path: Path) -> None:
@@ -467,6 +488,11 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
               + (" (" + ", ".join(f"{r['regime']} {r['perception']}/{r['barrier']}: {r['falls']}" for r in falls) + ")"
                  if falls else "")]
     deployed = [r for r in rows if r["regime"] == "deployment"]
+    handovers = sorted({r.get("handover") for r in deployed if r.get("handover")})
+    if handovers:
+        lines += ["", f"Deployment hand-over: {', '.join(handovers)} (throw: the walk policy holds the robot at "
+                  "its station and the dodge policy takes over at the throw, no blend, as the paper runs it; "
+                  "station: the dodge policy stands at the station before the throw)."]
     if deployed:
         lines += ["", "Recovery falls (deployment, outside the trial windows, under the walk policy or the "
                   "blend): " + ", ".join(f"{r['perception']}/{r['barrier']}: {r.get('recovery_falls', 0)}"
