@@ -11,35 +11,34 @@
 #
 # PLAN: a file, one run per line: NAME CONFIG [KEY=VALUE ...] (config overrides; `src=DIR` runs
 # that line with the package found in DIR instead of ./src, e.g. an older checkout for a
-# before/after comparison). Each run goes on from runs/gpu/NAME/latest.pt where an earlier call on
-# this machine left one, else from policies/NAME/resume.pt where the repository has one.
-# Unpack the results here with scripts/unpack_gpu.sh.
+# before/after comparison; `from=FILE` is the resume file a new run starts from, e.g. a published
+# cell to fine-tune). Each run goes on from runs/gpu/NAME/latest.pt where an earlier call on this
+# machine left one, else from its `from=` file, else from policies/NAME/resume.pt where the
+# repository has one. Unpack the results here with scripts/unpack_gpu.sh.
+#
+# Short calls: a lent machine can be taken back mid-call, and then nothing of that call comes
+# back, so each call trains a few minutes and the next call on the warm machine goes on from
+# runs/gpu/ (kept there between calls). Warp's kernel cache lives in /tmp (WARP_CACHE_PATH), which
+# a warm machine keeps too, so only its first call compiles. The job prints each run's start-up
+# (process start to its first iteration: env build, kernel load or compilation, graph capture).
 set -uo pipefail
 plan=${1:?PLAN file}; minutes=${2:?MINUTES}; worlds=${3:-8192}
 out=${OUT:-gpu_out}; runs=runs/gpu; save_every=${SAVE_EVERY:-25}
 mkdir -p "$out" "$runs"; out=$(cd "$out" && pwd)
-py=${PYTHON:-python3}
 base_path=${PYTHONPATH:-}
-
-if command -v nvidia-cuda-mps-control >/dev/null 2>&1; then
-  nvidia-cuda-mps-control -d 2>/dev/null  # fails harmlessly where a daemon already runs
-  if pgrep -f nvidia-cuda-mps-control >/dev/null && $py -c "import torch; torch.zeros(1, device='cuda')" 2>/dev/null; then
-    echo "CUDA MPS on"
-  else
-    echo quit | nvidia-cuda-mps-control 2>/dev/null; echo "CUDA MPS unavailable: runs take turns on the GPU"
-  fi
-fi
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | sed 's/^/GPU: /'
+source "$(dirname "$0")/gpu_env.sh"
 # the GPU's memory in use every 10 s, all processes together (the peak goes in the note)
 nvidia-smi --query-gpu=timestamp,memory.used --format=csv,noheader -l 10 > "$out/gpu_memory.csv" 2>/dev/null &
 mem_pid=$!
 
-names=(); declare -A pid cfg sets src
+names=(); declare -A pid cfg sets src from ready lines_before
 while read -r name config rest; do
   [[ -z ${name:-} || $name == \#* ]] && continue
-  names+=("$name"); cfg[$name]=$config; src[$name]=src; sets[$name]=""
+  names+=("$name"); cfg[$name]=$config; src[$name]=src; sets[$name]=""; from[$name]=""
   for kv in $rest; do
-    if [[ $kv == src=* ]]; then src[$name]=${kv#src=}; else sets[$name]+=" $kv"; fi
+    if [[ $kv == src=* ]]; then src[$name]=${kv#src=}
+    elif [[ $kv == from=* ]]; then from[$name]=${kv#from=}
+    else sets[$name]+=" $kv"; fi
   done
 done < "$plan"
 
@@ -67,12 +66,28 @@ for n in "${names[@]}"; do
   d=$runs/$n; mkdir -p "$d"
   resume=()
   if [[ -f $d/latest.pt ]]; then resume=(--resume "$d/latest.pt")
+  elif [[ -n ${from[$n]} ]]; then resume=(--resume "${from[$n]}")
   elif [[ -f policies/$n/resume.pt ]]; then resume=(--resume "policies/$n/resume.pt"); fi
+  [[ -f $d/train.log ]] && echo "---- call at $(date -u +%H:%M:%S) UTC" >> "$d/train.log"
+  lines_before[$n]=0; [[ -f $d/train.log ]] && lines_before[$n]=$(wc -l < "$d/train.log")
   echo "start $n: ${cfg[$n]} ${resume[*]:-from scratch}${sets[$n]} (package from ${src[$n]})"
   PYTHONPATH="$PWD/${src[$n]}:$base_path" timeout "$kill_after" $py -m pacman_rl train --config "${cfg[$n]}" \
     --run-dir "$d" "${resume[@]}" --set "env.num_envs=$worlds" train.max_iterations=1000000 \
     "train.max_minutes=$minutes" "train.save_interval=$save_every" ${sets[$n]} >>"$d/train.log" 2>&1 &
   pid[$n]=$!
+done
+# start-up of each run: seconds from its launch to its first iteration line in this call
+up=0
+while [[ $up -lt ${#names[@]} ]] && pgrep -P $$ -f "pacman_rl train" >/dev/null; do
+  for n in "${names[@]}"; do
+    [[ -n ${ready[$n]:-} ]] && continue
+    if tail -n +$(( ${lines_before[$n]} + 1 )) "$runs/$n/train.log" 2>/dev/null | grep -q '^iteration '; then
+      ready[$n]=$(( $(date +%s) - started )); up=$(( up + 1 )); echo "start-up $n: ${ready[$n]} s to its first iteration"
+    elif ! kill -0 "${pid[$n]}" 2>/dev/null; then
+      ready[$n]=failed; up=$(( up + 1 )); echo "start-up $n: ended before its first iteration"
+    fi
+  done
+  sleep 2
 done
 while pgrep -P $$ -f "pacman_rl train" >/dev/null; do sleep 30; pack; done
 for n in "${names[@]}"; do
@@ -82,12 +97,15 @@ for n in "${names[@]}"; do
   [[ $rc == 0 ]] || tail -3 "$runs/$n/train.log" | sed "s/^/  $n: /"
 done
 pack
-for n in "${names[@]}"; do
+evals=()
+for n in "${names[@]}"; do  # the evaluations at once (one small env each)
   [[ -f $runs/$n/export/policy.pt ]] || continue
   grep -q '"perception": "none"' "$runs/$n/export/policy.json" && continue  # a walk policy: no throws to dodge
-  PYTHONPATH="$PWD/${src[$n]}:$base_path" $py -m pacman_rl eval --policy "$runs/$n/export" --throws 100 --seed 0 \
-    --regime reset --device "${EVAL_DEVICE:-cuda}" --out "$runs/$n/eval" 2>&1 | tail -1 | sed "s/^/eval $n: /"
+  (PYTHONPATH="$PWD/${src[$n]}:$base_path" $py -m pacman_rl eval --policy "$runs/$n/export" --throws 100 --seed 0 \
+    --regime reset --device "${EVAL_DEVICE:-cuda}" --out "$runs/$n/eval" 2>&1 | tail -1 | sed "s/^/eval $n: /") &
+  evals+=($!)
 done
+[[ ${#evals[@]} -gt 0 ]] && wait "${evals[@]}"
 pack
 kill "$mem_pid" 2>/dev/null
 peak=$(awk -F', ' '{ gsub(/ MiB/, "", $2); if ($2 > m) m = $2 } END { print m + 0 }' "$out/gpu_memory.csv" 2>/dev/null)

@@ -1,25 +1,42 @@
 #!/usr/bin/env bash
-# Unpack what scripts/gpu_job.sh brought back and publish the named runs into policies/.
+# Unpack what scripts/gpu_job.sh brought back and publish the named runs.
 #
-#   bash scripts/unpack_gpu.sh FILES_DIR [NAME[:CELL] ...]
+#   bash scripts/unpack_gpu.sh FILES_DIR [--if-better] [NAME[:DEST] ...]
 #
 # Every NAME.tgz (and NAME_snapshots.tgz) of FILES_DIR is extracted into runs/gpu_back/NAME/. Each
-# NAME given is then published, overwriting in place: policies/CELL/{resume.pt, export/policy.pt,
-# export/policy.json, curve.csv, eval.json} (CELL defaults to NAME, e.g. link_cbf_state_ppo:link_cbf_state
-# publishes a plan's PPO run as the cell; the repository keeps no checkpoint series).
+# NAME given is then published, overwriting in place: DEST/{resume.pt, export/policy.pt,
+# export/policy.json, curve.csv, eval.json}. DEST is policies/DEST where it names a cell (default:
+# policies/NAME; e.g. link_cbf_fixedcam_student:link_cbf_fixedcam), or a path where it holds a '/'
+# (e.g. results/gpu_twin/link_cbf_fixedcam_rl). With --if-better a run with an evaluation is only
+# published where it dodged more of the 100 seeded reset throws (fewer falls on a tie) than the
+# eval.json already there; a run without one (the walk policy) is always published.
 set -euo pipefail
 src=${1:?FILES_DIR}; shift
+if_better=0
+[[ ${1:-} == --if-better ]] && { if_better=1; shift; }
 for t in "$src"/*.tgz; do
+  [[ -e $t ]] || continue
   n=$(basename "$t" .tgz); n=${n%_snapshots}
   mkdir -p "runs/gpu_back/$n" && tar xzf "$t" -C "runs/gpu_back/$n"
 done
+score() {  # "successes falls" of a result.json / eval.json, or nothing
+  [[ -f $1 ]] && python3 -c "import json, sys; r = json.load(open(sys.argv[1])); h, f = r['hits'], r['falls']; \
+print(sum(not a and not b for a, b in zip(h, f)), sum(f))" "$1"
+}
 for arg in "$@"; do
-  n=${arg%%:*}; cell=${arg#*:}
-  d=runs/gpu_back/$n; p=policies/$cell
+  n=${arg%%:*}; dest=${arg#*:}
+  [[ $dest == */* ]] || dest=policies/$dest
+  d=runs/gpu_back/$n
   [[ -f $d/export/policy.pt ]] || { echo "no export for $n in $src" >&2; exit 1; }
-  mkdir -p "$p/export"
-  cp "$d/export/policy.pt" "$d/export/policy.json" "$p/export/"
-  for f in resume.pt curve.csv; do [[ -f $d/$f ]] && cp "$d/$f" "$p/$f"; done
-  [[ -f $d/eval/result.json ]] && cp "$d/eval/result.json" "$p/eval.json"
-  du -sh "$p" | sed 's/^/published /'
+  if [[ $if_better == 1 && -f $d/eval/result.json && -f $dest/eval.json ]]; then
+    read -r new_s new_f <<< "$(score "$d/eval/result.json")"; read -r old_s old_f <<< "$(score "$dest/eval.json")"
+    if (( new_s < old_s || (new_s == old_s && new_f >= old_f) )); then
+      echo "kept $dest: $n dodged $new_s/100 ($new_f falls), the published one $old_s/100 ($old_f falls)"; continue
+    fi
+  fi
+  mkdir -p "$dest/export"
+  cp "$d/export/policy.pt" "$d/export/policy.json" "$dest/export/"
+  for f in resume.pt curve.csv; do [[ -f $d/$f ]] && cp "$d/$f" "$dest/$f"; done
+  [[ -f $d/eval/result.json ]] && cp "$d/eval/result.json" "$dest/eval.json"
+  echo "published $n into $dest ($(du -sh "$dest" | cut -f1)$( [[ -f $d/eval/result.json ]] && echo ", $(score "$d/eval/result.json" | awk '{ print $1 "/100 dodged, " $2 " falls" }')"))"
 done

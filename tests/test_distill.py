@@ -50,7 +50,8 @@ def test_dagger_mixes_the_teacher_out_and_the_student_learns_it(teacher, tmp_pat
     from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
 
     cfg = load_config("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}",
-                                                 "train.distill.mix_iterations=2", "train.distill.epochs=4"])
+                                                 "train.distill.mix_iterations=2", "train.distill.reuse=8",
+                                                 "train.distill.batch_size=32"])
     env = DodgeEnv(cfg)
     runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
     alg = runner.alg
@@ -74,6 +75,59 @@ def test_dagger_mixes_the_teacher_out_and_the_student_learns_it(teacher, tmp_pat
     behaviour = [loss["behavior"] for loss, _ in losses]
     print("behaviour loss per update:", [round(x, 4) for x in behaviour])
     assert behaviour[-1] < 0.5 * behaviour[0]
+
+
+def test_the_dataset_aggregates_rollouts_relabelled_by_the_teacher(teacher):
+    """With the student acting alone (β = 0), every state of three rollouts is in the dataset with
+    the teacher's action for it, not the executed one, and minibatches come from every rollout."""
+    from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
+
+    cfg = load_config("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}",
+                                                 "train.distill.mix_iterations=0", "train.distill.batch_size=64"])
+    env = DodgeEnv(cfg)
+    alg = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg).alg
+    obs = env.get_observations()
+    labels, executed, seen = [], [], []
+    for _ in range(3):
+        with torch.inference_mode():
+            for _ in range(cfg.train.distill.num_steps_per_env):
+                actions = alg.act(obs)
+                labels.append(alg.teacher(obs))
+                executed.append(actions)
+                seen.append(obs["actor"])
+                obs, rew, done, extras = env.step(actions)
+                alg.process_env_step(obs, rew, done, extras)
+        _, stats = alg.update()
+    n = 3 * cfg.train.distill.num_steps_per_env * env.num_envs
+    data = alg.dataset
+    assert data.count == n and stats["Distillation/dataset_states"] == n
+    torch.testing.assert_close(data.actions[:n], torch.cat(labels))  # the teacher's labels, in order
+    assert (data.actions[:n] - torch.cat(executed)).abs().max() > 1e-3  # not what was executed
+    torch.testing.assert_close(data.obs[:n].float(), torch.cat(seen), atol=2e-3, rtol=1e-3)  # fp16
+    # gradient steps per update: reuse x the new states, in batches
+    assert stats["Distillation/gradient_steps"] == -(-4 * n // 3 // 64)
+    # a large draw covers every rollout's states
+    per_rollout = n // 3
+    torch.manual_seed(0)
+    drawn, _ = data.sample(1024)
+    rollout_of = {tuple(data.obs[i].tolist()): i // per_rollout for i in range(n)}
+    assert {rollout_of[tuple(x.half().tolist())] for x in drawn} == {0, 1, 2}
+
+
+def test_dataset_ring_keeps_the_newest_states():
+    from pacman_rl.rl.distill import AggregatedDataset, cosine_learning_rate
+
+    data = AggregatedDataset(5, 2, 1, "cpu")
+    for k in range(4):  # 4 rollouts of 2 states: the oldest 3 states are overwritten
+        data.add(torch.full((2, 2), float(k)), torch.full((2, 1), float(k)))
+    assert data.count == 5 and sorted(data.actions.flatten().tolist()) == [1.0, 2.0, 2.0, 3.0, 3.0]
+    assert data.newest(2).tolist() == [[3.0, 3.0], [3.0, 3.0]]
+    data.add(torch.arange(14.0).view(7, 2), torch.arange(7.0).view(7, 1))  # more than it holds
+    assert sorted(data.actions.flatten().tolist()) == [2.0, 3.0, 4.0, 5.0, 6.0]
+    assert cosine_learning_rate(0, 1e-3, 1e-4, 100) == pytest.approx(1e-3)
+    assert cosine_learning_rate(50, 1e-3, 1e-4, 100) == pytest.approx(5.5e-4)
+    assert cosine_learning_rate(500, 1e-3, 1e-4, 100) == pytest.approx(1e-4)
+    assert cosine_learning_rate(7, 1e-3, 1e-4, 0) == 1e-3
 
 
 def test_distilled_student_trains_exports_and_resumes(teacher, tmp_path):

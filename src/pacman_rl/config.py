@@ -329,6 +329,24 @@ class HomeCfg:
 
 
 @dataclass
+class HandoverCfg:
+    """Hand-over worlds: training for the paper's deployment protocol (SPEC §10). In this share of
+    the thrown-at worlds a frozen walk policy keeps the robot between throws, walking it home under
+    the P-controller of ``env.home`` and holding it there, for ``env.throws.interval`` before each
+    throw (from the episode's start, or the end of the last trial window); the policy in training
+    acts from the step after each launch for the trial window (2.4 s), then hands back. So it meets
+    every throw as on the robot: its history holds the walk policy's actions and stance. The steps
+    the walk policy acted are left out of PPO's policy gradient (``extras["policy_acted"]``); DAgger
+    labels them too. ``pacman-eval`` turns the worlds off."""
+
+    fraction: float = 0.0
+    """Share of the thrown-at worlds that are hand-over worlds (0: none, the paper's recipe)."""
+    walk_policy: str = ""
+    """The frozen walk policy: an export of configs/walk.yaml (``policies/walk``, a run directory
+    or its ``export/``); needed when ``fraction`` > 0."""
+
+
+@dataclass
 class RandomizationCfg:
     """Training-time physics and sensor randomisation (SPEC §7); ``pacman-eval`` turns it off."""
 
@@ -433,6 +451,7 @@ class EnvCfg:
     barriers: BarrierCfg = field(default_factory=BarrierCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
     home: HomeCfg = field(default_factory=HomeCfg)
+    handover: HandoverCfg = field(default_factory=HandoverCfg)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
     walk: WalkCfg = field(default_factory=WalkCfg)
 
@@ -586,10 +605,23 @@ class DistillCfg:
     mix_iterations: int = 100
     """The teacher's action is executed with a probability that decays linearly from 1 to 0 over
     this many iterations; the student acts alone from then on."""
-    epochs: int = 2
-    """Passes over each rollout (one gradient step per stored control step)."""
+    dataset_size: int = 262144
+    """States kept in the aggregated dataset (student observation, teacher action), the most recent
+    first out: DAgger trains on what the student visited over many rollouts, relabelled by the
+    teacher, not on the last rollout alone. The default keeps 170 iterations of 64 CPU worlds (24
+    steps each; 0.5 GB in fp16 for a camera cell) or 2.7 of 4096 GPU worlds."""
+    batch_size: int = 1024
+    """States per gradient step, drawn uniformly from the whole dataset (across rollouts)."""
+    reuse: float = 4.0
+    """Gradient steps per iteration: this many times the iteration's new states, in batches, so
+    the same default gives 6 steps at 64 CPU worlds and 384 at 4096 GPU worlds (at 24 steps each)."""
     learning_rate: float = 1e-3
-    """Adam step size of the student."""
+    """Adam step size of the student at the start."""
+    final_learning_rate: float = 1e-4
+    """Step size the cosine schedule reaches after ``decay_iterations`` and keeps."""
+    decay_iterations: int = 2500
+    """Iterations over which the step size decays (about 100 minutes of 64 worlds on 2 CPU cores,
+    or 20 minutes of 4096 worlds on an H100)."""
     max_grad_norm: float = 1.0
 
 
@@ -638,7 +670,8 @@ MOVED_KEYS = {
     "train.motion_dir": "env.motion_dir",
     "train.teacher": "train.distill.teacher",
     "train.teacher_mix_iterations": "train.distill.mix_iterations",
-    "train.distill_epochs": "train.distill.epochs",
+    "train.distill_epochs": "train.distill.reuse (gradient steps per iteration: reuse × new states / batch_size)",
+    "train.distill.epochs": "train.distill.reuse (gradient steps per iteration: reuse × new states / batch_size)",
     "train.distill_learning_rate": "train.distill.learning_rate",
     **{f"train.amp_{k}": f"train.amp.{k}" for k in ("task_share", "learning_rate", "hidden_dims", "weight_decay",
                                                      "grad_penalty", "replay_size", "num_batches")},
@@ -863,11 +896,24 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.estimator.max_missed", env.estimator.max_missed >= 0, "must be ≥ 0"),
         ("env.estimator.max_rejected", env.estimator.max_rejected >= 1, at_least_1),
         ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
+        ("env.handover.fraction", 0 <= env.handover.fraction <= 1, unit),
+        ("env.handover.fraction", env.handover.fraction == 0 or bool(env.handover.walk_policy),
+         "needs env.handover.walk_policy: the walk policy's export (e.g. policies/walk)"),
+        ("env.handover.fraction", env.handover.fraction == 0 or (env.task == "dodge" and t.learner != "sac"),
+         "needs a dodge cell trained by PPO or DAgger (SAC's replay keeps the policy's own actions, not the "
+         "walk policy's)"),
         ("env.reference_init", 0 <= env.reference_init <= 1, unit),
         ("train.max_iterations", t.max_iterations >= 1, at_least_1),
         ("train.ppo.num_steps_per_env", t.ppo.num_steps_per_env >= 1, at_least_1),
         ("train.sac.num_steps_per_env", t.sac.num_steps_per_env >= 1, at_least_1),
         ("train.distill.num_steps_per_env", t.distill.num_steps_per_env >= 1, at_least_1),
+        ("train.distill.dataset_size", t.distill.dataset_size >= 0, "must be ≥ 0 (0: the last rollout only)"),
+        ("train.distill.batch_size", t.distill.batch_size >= 1, at_least_1),
+        ("train.distill.reuse", t.distill.reuse > 0, positive),
+        ("train.distill.learning_rate", t.distill.learning_rate > 0, positive),
+        ("train.distill.final_learning_rate", 0 < t.distill.final_learning_rate <= t.distill.learning_rate,
+         "must be > 0 and ≤ train.distill.learning_rate"),
+        ("train.distill.decay_iterations", t.distill.decay_iterations >= 0, "must be ≥ 0 (0: a constant step size)"),
         ("train.save_interval", t.save_interval >= 1, at_least_1),
         ("train.max_minutes", t.max_minutes >= 0, "must be ≥ 0 (0: no limit)"),
         ("train.amp.task_share", 0 <= t.amp.task_share <= 1, unit),

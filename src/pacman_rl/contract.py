@@ -185,6 +185,16 @@ def export_policy(actor, out_dir: Path, metadata: dict) -> Path:
     return out_dir / "policy.pt"
 
 
+def resolve_export(path: str | Path, what: str) -> Path:
+    """The export folder (``policy.pt`` + ``policy.json``) of a policy given as ``policies/<cell>``,
+    a run directory, an export folder or a ``policy.pt``; ``what`` names the setting in the error."""
+    p = Path(path)
+    for candidate in (p, p / "export", p.parent if p.suffix == ".pt" else None):
+        if candidate is not None and (candidate / "policy.pt").is_file() and (candidate / "policy.json").is_file():
+            return candidate
+    raise FileNotFoundError(f"{what}: no exported policy (policy.pt + policy.json) at {path} or in its export/ folder")
+
+
 def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
     """Load ``policy.pt`` and the ``policy.json`` beside it (one clear error when either is missing)."""
     path = Path(path)

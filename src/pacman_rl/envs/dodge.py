@@ -139,6 +139,13 @@ class DodgeEnv(VecEnv):
         self.home_yaw = torch.zeros(n, **f32)
         self.home_world = torch.zeros(n, dtype=torch.bool, device=dev)
         """(N,) this episode walks home after displacements (``env.home``)."""
+        self.handover_world = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) this episode's throws are handed over from a frozen walk policy (``env.handover``)."""
+        self.dodge_steps_left = torch.zeros(n, dtype=torch.long, device=dev)
+        """(N,) hand-over worlds: control steps left in which the policy acts after the last launch."""
+        self.walk_acting = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) the frozen walk policy acts at the coming step (hand-over worlds between throws)."""
+
         self.collapse_time = torch.zeros(n, **f32)
         self.reset_qpos = self.sim.default_qpos.expand(n, -1).clone()
         self.motions = None
@@ -179,6 +186,8 @@ class DodgeEnv(VecEnv):
         """Return ``extras["final_obs"]``: the observation of the state a step ended in, before
         the auto-reset (the worlds it did not reset: the same as the returned observation)."""
         self.observations = Observations(self, amp_features, teacher=bool(cfg.train.distill.teacher))
+        self.walk_policy = self._load_walk_policy() if env.handover.fraction > 0 else None
+        """The frozen walk export of the hand-over worlds (TorchScript on the env's device)."""
         self.amp_obs_dim = self.observations.amp_dim if amp_features else None
         self.use_cuda_graph = (cfg.sim.cuda_graph if cuda_graph is None else cuda_graph) and self.sim.device == "cuda"
         self._graph = None
@@ -257,6 +266,7 @@ class DodgeEnv(VecEnv):
         """Start a new episode in every world (e.g. after ``set_throw_schedule``); returns the observations."""
         everyone = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         self._reset(everyone)
+        self.walk_acting.copy_(self.handover_world)
         self.sim.forward()
         self._update_commands(everyone)
         self._perceive(everyone)
@@ -288,6 +298,10 @@ class DodgeEnv(VecEnv):
     def _step(self):
         sim, ix = self.sim, self.sim.index
         actions = self._actions_in
+        acting = self.walk_acting.clone()  # the worlds whose action this step is the walk policy's
+        if self.walk_policy is not None:
+            walk = self.walk_policy(self.observations.state_proprio())
+            actions = torch.where(acting.unsqueeze(-1), walk, actions)
         self.last_actions.copy_(self.actions)
         self.actions.copy_(actions)
         q_target = self.default_joint_pos + self.action_scale * self.actions
@@ -317,6 +331,11 @@ class DodgeEnv(VecEnv):
         self.link_cbf = self._link_cbf(st, live)
         fire, pos_w, vel_w, radius, park = self.launcher.update(
             st["ball_pos_w"], st["pelvis_pos_w"][:, :2], st["yaw"], st["base_lin_vel_w"][:, :2], self.physics_dt)
+        if self.walk_policy is not None:  # the policy takes each throw from the next step, for the trial window
+            handed = fire & self.handover_world
+            self.dodge_steps_left.copy_(torch.where(handed, TRIAL_STEPS, (self.dodge_steps_left - 1).clamp(min=0)))
+            # the walk policy's time before the next throw counts from the end of that window
+            self.launcher.timer.add_(torch.where(handed, TRIAL_STEPS * self.dt, 0.0))
 
         # terminations
         fall, collapse_time = fall_state(st["pelvis_pos_w"][:, 2], projected_gravity(st["quat"]),
@@ -336,6 +355,9 @@ class DodgeEnv(VecEnv):
         curve = self._trials(hit, fall & ~nan, fire & ~done, done, live)
         self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done, curve)}
+        if self.walk_policy is not None:
+            extras["policy_acted"] = ~acting  # PPO leaves the walk policy's steps out of its policy gradient
+            extras["log"]["handover/walk_acting"] = acting.float().mean()
         if self.amp:
             extras["amp_next"] = self.observations.amp_features()  # s′ before auto-reset
         first_pass = not self.final_obs  # with final_obs the pass after the reset only refills reset worlds
@@ -345,6 +367,7 @@ class DodgeEnv(VecEnv):
             self._perceive(nobody)
             final = self.observations.build(self._state(), nobody)
         self._reset(done)
+        self.walk_acting.copy_(self.handover_world & (self.dodge_steps_left == 0))
         sim.forward()
         self._update_commands(done, tick=first_pass)
         self._perceive(done, advance=first_pass)
@@ -355,6 +378,21 @@ class DodgeEnv(VecEnv):
         return self._obs, reward, done, extras
 
     # ------------------------------------------------------------------ pieces of the step
+
+    def _load_walk_policy(self):
+        """The hand-over worlds' frozen walk export (``env.handover.walk_policy``), checked to be
+        a walk policy of this proprioceptive layout, on the env's device."""
+        from pacman_rl.contract import check_policy, load_policy, resolve_export
+
+        path = resolve_export(self.cfg.env.handover.walk_policy, "env.handover.walk_policy")
+        module, meta = load_policy(path)
+        if meta.get("perception") != "none":
+            raise ValueError(f"env.handover.walk_policy {path}: a walk policy has perception 'none', "
+                             f"this one has {meta.get('perception')!r}")
+        check_policy(module, self.observations.state_proprio().shape[-1], str(path), "walk observation")
+        for p in module.parameters():
+            p.requires_grad_(False)
+        return module.to(self.device).eval()
 
     def _hold_reset_pose(self) -> None:
         qpos, qvel = self.sim.qpos.clone(), self.sim.qvel.clone()
@@ -386,12 +424,16 @@ class DodgeEnv(VecEnv):
         regime's go-to controller writes them). ``tick``: a control step has passed since the last
         call (command timers run; the P-controller has none)."""
         hc = self.cfg.env.home
-        if hc.fraction <= 0:
+        if hc.fraction <= 0 and self.walk_policy is None:
             return
         st = self._state()
-        cmd = goto_command(st["pelvis_pos_w"][:, :2], st["yaw"], self.home_xy, self.home_yaw, hc.kp, hc.kp,
-                           self._home_limits, hc.max_lin_vel)
-        self.commands.copy_(torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd)))
+        pos, yaw = st["pelvis_pos_w"][:, :2], st["yaw"]
+        cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, hc.kp, hc.kp, self._home_limits, hc.max_lin_vel)
+        cmd = torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd))
+        if self.walk_policy is not None:  # the walk policy of a hand-over world: the deploy loop's go-to command
+            walk_cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw)
+            cmd = torch.where(self.walk_acting.unsqueeze(-1), walk_cmd, cmd)
+        self.commands.copy_(cmd)
 
     def _trials(self, hit, fall, fire, done, live) -> dict[str, torch.Tensor]:
         """Learning-curve bookkeeping: each throw's trial runs from its launch until a hit, a fall or
@@ -503,7 +545,13 @@ class DodgeEnv(VecEnv):
         for s in self.episode_sums.values():
             s.masked_fill_(mask, 0.0)
         self.launcher.reset(mask)
-        home = ~self.launcher.standing & (torch.rand(n, generator=self.gen, device=dev) < env.home.fraction)
+        thrown_at = ~self.launcher.standing
+        if self.walk_policy is not None:
+            hand = thrown_at & (torch.rand(n, generator=self.gen, device=dev) < env.handover.fraction)
+            self.handover_world.copy_(torch.where(mask, hand, self.handover_world))
+            self.dodge_steps_left.masked_fill_(mask, 0)
+            thrown_at = thrown_at & ~hand  # a hand-over world's walking home is the walk policy's
+        home = thrown_at & (torch.rand(n, generator=self.gen, device=dev) < env.home.fraction)
         self.home_world.copy_(torch.where(mask, home, self.home_world))
         if self.randomize:
             self._randomize_episode(mask)

@@ -101,9 +101,14 @@ class Observations:
         if self.amp:
             groups["amp"] = self.amp_features()
         if self.teacher:  # what a state-oracle teacher sees of the same worlds (distillation)
-            state_proprio = self.history[..., : self._teacher_frame].reshape(n, -1)[:, self._teacher_perm]
-            groups["teacher"] = torch.cat([state_proprio, ball_pos_h, ball_vel_h], dim=-1)
+            groups["teacher"] = torch.cat([self.state_proprio(), ball_pos_h, ball_vel_h], dim=-1)
         return TensorDict(groups, batch_size=[n], device=env.device)
+
+    def state_proprio(self) -> torch.Tensor:
+        """(N, 384) the proprioceptive history as a state-oracle policy or the walk policy reads it:
+        term-major, without the gimbal angle (the teacher's and the walk policy's inputs)."""
+        n = self.env.num_envs
+        return self.history[..., : self._teacher_frame].reshape(n, -1)[:, self._teacher_perm]
 
     def amp_features(self) -> torch.Tensor:
         """(N, F) AMP body features of the current state (SPEC §5), as the motion clips compute them."""

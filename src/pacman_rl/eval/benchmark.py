@@ -130,7 +130,7 @@ def eval_config(policy: PolicyAdapter, num_envs: int, device: str, seed: int, ov
         f"env.ball_source={policy.ball_source}",
         "env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.throws.standing_fraction=0.0",
         "env.camera.randomize=false", "env.randomization.enabled=false", "env.reference_init=0.0",
-        "env.home.fraction=0.0", "env.episode_length_s=30.0", *overrides,
+        "env.home.fraction=0.0", "env.handover.fraction=0.0", "env.episode_length_s=30.0", *overrides,
     ])
 
 

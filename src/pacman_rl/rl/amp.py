@@ -6,8 +6,8 @@ reward into the task reward (0.5 · r_task + 0.5 · (0.5 · style), the style te
 logged style share, and their optimiser and checkpoint state. It owns no rollout: a learner hands
 it pairs and asks it for rewards.
 
-- ``AMPPPO`` (rsl-rl's PPO) mixes the style reward in as each step is stored and keeps the policy
-  pairs in ``PairBuffer`` for the discriminator.
+- ``AMPPPO`` (rsl-rl's PPO, as ``rl/ppo.py`` runs it) mixes the style reward in as each step is
+  stored and keeps the policy pairs in ``PairBuffer`` for the discriminator.
 - ``AMPSAC`` (rsl-rl's SAC) stores every transition's pair and task reward beside its replay
   (``StyleReplay``): every sampled window gets its style reward from the *current*
   discriminator, and the discriminator trains on replayed pairs.
@@ -27,10 +27,12 @@ from collections.abc import Callable
 
 import torch
 import torch.nn as nn
-from rsl_rl.algorithms import PPO, SAC
+from rsl_rl.algorithms import SAC
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from rsl_rl.storage import ReplayBuffer
 from tensordict import TensorDict
+
+from pacman_rl.rl.ppo import PacmanPPO
 
 
 class AMPDiscriminator(nn.Module):
@@ -236,7 +238,7 @@ class _CarriesAMP:
         self.amp.broadcast()
 
 
-class AMPPPO(_CarriesAMP, PPO):
+class AMPPPO(_CarriesAMP, PacmanPPO):
     """PPO whose stored rewards include the style reward, with discriminator steps after each PPO update."""
 
     def __init__(self, actor, critic, storage, amp_cfg: dict, **kwargs):

@@ -60,7 +60,7 @@ def amp_config(cfg: Config, obs_dim: int, num_envs: int, num_steps: int) -> dict
 
 def _ppo(cfg: Config, env) -> dict:
     p = cfg.train.ppo
-    algorithm = {"class_name": "pacman_rl.rl.amp:AMPPPO" if env.amp else "PPO",
+    algorithm = {"class_name": "pacman_rl.rl.amp:AMPPPO" if env.amp else "pacman_rl.rl.ppo:PacmanPPO",
                  "num_learning_epochs": p.num_learning_epochs, "num_mini_batches": p.num_mini_batches,
                  "clip_param": p.clip_param, "gamma": p.gamma, "lam": p.lam, "entropy_coef": p.entropy_coef,
                  "learning_rate": p.learning_rate, "max_grad_norm": p.max_grad_norm, "desired_kl": p.desired_kl,
@@ -126,9 +126,10 @@ def _dagger(cfg: Config, env) -> dict:
 
     d = cfg.train.distill
     return {"obs_groups": {"student": ["actor"], "teacher": ["teacher"]},
-            "algorithm": {"class_name": "pacman_rl.rl.distill:DAgger", "num_learning_epochs": d.epochs,
-                          "gradient_length": 1, "learning_rate": d.learning_rate, "max_grad_norm": d.max_grad_norm,
-                          "loss_type": "mse", "mix_iterations": d.mix_iterations},
+            "algorithm": {"class_name": "pacman_rl.rl.distill:DAgger", "learning_rate": d.learning_rate,
+                          "max_grad_norm": d.max_grad_norm, "loss_type": "mse", "mix_iterations": d.mix_iterations,
+                          "dataset_size": d.dataset_size, "batch_size": d.batch_size, "reuse": d.reuse,
+                          "final_learning_rate": d.final_learning_rate, "decay_iterations": d.decay_iterations},
             "student": _gaussian_actor(cfg),
             "teacher": {"class_name": "pacman_rl.rl.distill:TeacherPolicy", "path": str(resolve_teacher(d.teacher))}}
 
