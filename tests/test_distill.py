@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from conftest import cpu_config
@@ -153,3 +154,31 @@ def test_a_teacher_must_be_a_state_policy_of_the_same_barrier(teacher, tmp_path)
     with pytest.raises(FileNotFoundError, match="no exported policy"):
         train("link_cbf_gimbal.yaml", [*TINY, f"train.distill.teacher={tmp_path / 'nothing'}"],
               run_dir=str(tmp_path / "c"))
+
+
+def test_a_conv_student_trains_exports_and_runs_in_the_deploy_loop(teacher, tmp_path):
+    """``train.actor_network=conv``: the depth frames through the conv encoder; the export takes the
+    same flat observation (policy.json unchanged), reproduces the student and drives the deploy loop."""
+    from pacman_rl.contract import load_policy
+    from pacman_rl.deploy.loop import DeployLoop
+    from pacman_rl.deploy.mujoco_backend import MujocoBackend
+    from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
+
+    run = tmp_path / "conv"
+    conv = [*TINY, f"train.distill.teacher={teacher}", "train.actor_network=conv", "train.conv_channels=[4,8]",
+            "train.conv_latent=16"]
+    train("link_cbf_fixedcam.yaml", [*conv, "train.max_iterations=1"], run_dir=str(run))
+    module, meta = load_policy(run / "export")
+    assert meta["obs_dim"] == 960 and any(isinstance(m, torch.nn.Conv2d) or "Conv2d" in m.original_name
+                                          for m in module.modules())
+    cfg = load_config("link_cbf_fixedcam.yaml", conv)
+    env = DodgeEnv(cfg)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
+    runner.load(str(run / "latest.pt"))
+    obs = env.get_observations()
+    with torch.no_grad():
+        torch.testing.assert_close(module(obs["actor"]), runner.alg.student(obs), atol=1e-5, rtol=1e-5)
+    stats = DeployLoop(run / "export", MujocoBackend(), realtime=False).run(0.4)
+    assert len(stats.latencies) == 20 and all(np.isfinite(t).all() for t in stats.targets)
+    with pytest.raises(ConfigError, match="train.actor_network = conv is for a camera policy"):
+        load_config("link_cbf_state.yaml", ["train.actor_network=conv"])

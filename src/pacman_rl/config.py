@@ -641,6 +641,14 @@ class TrainCfg:
     save_interval: int = 100
     """Write a checkpoint (and its export, and the compact ``resume.pt``) every this many iterations."""
     actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    actor_network: Literal["mlp", "conv"] = "mlp"
+    """A camera policy's network (PPO's actor, the DAgger student): ``mlp`` over the whole
+    observation (the paper's), or ``conv``: the depth frames through a small convolutional encoder
+    (``rl/models.py``; ``conv_channels``, ``conv_latent``) beside the normalised proprioception."""
+    conv_channels: tuple[int, ...] = (16, 32)
+    """``conv``: output channels of the 3 × 3 convolutions (the first stride 1, then stride 2)."""
+    conv_latent: int = 128
+    """``conv``: size of the depth encoder's output."""
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
     activation: str = "elu"
     random_episode_start: bool = True
@@ -907,6 +915,9 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("train.ppo.num_steps_per_env", t.ppo.num_steps_per_env >= 1, at_least_1),
         ("train.sac.num_steps_per_env", t.sac.num_steps_per_env >= 1, at_least_1),
         ("train.distill.num_steps_per_env", t.distill.num_steps_per_env >= 1, at_least_1),
+        ("train.actor_network", t.actor_network == "mlp" or env.perception in ("fixed_camera", "gimbal"),
+         "is for a camera policy (env.perception fixed_camera or gimbal)"),
+        ("train.conv_latent", t.conv_latent >= 1, at_least_1),
         ("train.distill.dataset_size", t.distill.dataset_size >= 0, "must be ≥ 0 (0: the last rollout only)"),
         ("train.distill.batch_size", t.distill.batch_size >= 1, at_least_1),
         ("train.distill.reuse", t.distill.reuse > 0, positive),

@@ -220,7 +220,11 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
 
 
 def policy_input_size(module) -> int | None:
-    """The input size an exported actor's observation normaliser was built for (None: no normaliser)."""
+    """The input size of an exported actor: its ``input_size`` where it declares one (a conv
+    policy, whose normaliser sees only the proprioception), else the size its observation
+    normaliser was built for (None: no normaliser)."""
+    if isinstance(getattr(module, "input_size", None), int):
+        return module.input_size
     mean = getattr(getattr(module, "obs_normalizer", None), "_mean", None)
     return int(mean.shape[-1]) if isinstance(mean, torch.Tensor) else None
 

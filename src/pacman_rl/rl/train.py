@@ -68,14 +68,23 @@ def _ppo(cfg: Config, env) -> dict:
     if env.amp:
         algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs, cfg.train.num_steps_per_env)
     return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},  # asymmetric actor-critic
-            "algorithm": algorithm, "actor": _gaussian_actor(cfg), "critic": _model(cfg, cfg.train.critic_hidden_dims)}
+            "algorithm": algorithm, "actor": _gaussian_actor(cfg, env),
+            "critic": _model(cfg, cfg.train.critic_hidden_dims)}
 
 
-def _gaussian_actor(cfg: Config) -> dict:
-    """PPO's actor (and the DAgger student, which has its network): a Gaussian with the std floor."""
-    p = cfg.train.ppo
-    return _model(cfg, cfg.train.actor_hidden_dims, distribution_cfg={
+def _gaussian_actor(cfg: Config, env) -> dict:
+    """PPO's actor (and the DAgger student, which has its network): a Gaussian with the std floor,
+    on an MLP or (``train.actor_network=conv``) the depth encoder of ``rl/models.py``."""
+    p, t = cfg.train.ppo, cfg.train
+    actor = _model(cfg, t.actor_hidden_dims, distribution_cfg={
         "class_name": "GaussianDistribution", "init_std": p.init_noise_std, "std_range": [p.min_action_std, 1e6]})
+    if t.actor_network == "conv":
+        from pacman_rl.contract import DEPTH_SLOT, FRAME_H, FRAME_W
+
+        depth = env.layout[DEPTH_SLOT]
+        actor.update(class_name="pacman_rl.rl.models:DepthConvModel", depth_start=depth.start, frames=depth.frames,
+                     height=FRAME_H, width=FRAME_W, channels=list(t.conv_channels), latent=t.conv_latent)
+    return actor
 
 
 def replay_capacity(cfg: Config, num_envs: int) -> int:
@@ -130,7 +139,7 @@ def _dagger(cfg: Config, env) -> dict:
                           "max_grad_norm": d.max_grad_norm, "loss_type": "mse", "mix_iterations": d.mix_iterations,
                           "dataset_size": d.dataset_size, "batch_size": d.batch_size, "reuse": d.reuse,
                           "final_learning_rate": d.final_learning_rate, "decay_iterations": d.decay_iterations},
-            "student": _gaussian_actor(cfg),
+            "student": _gaussian_actor(cfg, env),
             "teacher": {"class_name": "pacman_rl.rl.distill:TeacherPolicy", "path": str(resolve_teacher(d.teacher))}}
 
 
