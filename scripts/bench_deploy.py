@@ -2,6 +2,8 @@
 
     taskset -c 0 python scripts/bench_deploy.py [--steps 3000] [--perception fixed_camera]
     taskset -c 0 python scripts/bench_deploy.py --perception state --ball-source estimator [--filter]
+    taskset -c 0 python scripts/bench_deploy.py --camera realsense [--camera-mount d435i_trained_pose]
+    taskset -c 0 python scripts/bench_deploy.py --camera realsense --camera-bag FILE.db3
 
 Builds trained-shape exports (rsl-rl's 512-256-128 MLP actors with observation normalisers,
 random weights: inference costs what a trained policy's does) of the dodge cell and the walk
@@ -13,6 +15,16 @@ kinematics). Printed: the loop's step latency (from reading the robot to the tar
 what the 20 ms deadline bounds; the simulated robot's own physics runs after it, in
 ``send_targets``), mean, 99th percentile and worst, deadline misses, and the machine. Run it on an
 otherwise idle machine; ``taskset -c 0`` pins it to one core.
+
+``--camera realsense``: the robot's real camera path instead of the simulator's camera: the G1
+backend in dry run beside the simulated robot, its camera a ``HeadCamera`` reading a D435i through
+pyrealsense2 — a software device (``SoftwareD435``: the nominal D435i's 848 × 480 depth and RGB at
+60 Hz) fed, after each step's target (outside the timed part, as a camera's USB transfer is), the
+next of 40 frame pairs pre-rendered by ray casting the simulated scene from ``--camera-mount`` as a
+ball flies from 3.5 m to the robot's head — or a recording (``--camera-bag``), paced by the
+simulation's clock. Each step then pays for the syncer, alignment, segmentation, the SDK's point
+cloud, the reprojection into the trained camera and the node at the real resolution; their mean
+times per new frame pair are printed too.
 """
 
 from __future__ import annotations
@@ -50,6 +62,70 @@ def trained_shape_export(config: str, out: Path) -> Path:
     return out
 
 
+def flight_frames(sim, mount, camera, n: int = 40):
+    """``n`` (depth m, RGB) pairs of ``camera`` (a ``SoftwareD435``) on ``mount`` as the ball flies from 3.5 m
+    ahead of the camera to 0.4 m (ray cast in the simulated scene: floor, ball, robot collision geoms)."""
+    import mujoco
+
+    from pacman_rl.deploy.mujoco_backend import mount_views
+    from pacman_rl.robot import g1
+    from pacman_rl.sim.scene import BALL_GROUP, ROBOT_COLLISION_GROUP
+
+    m, d, ix = sim.model, sim.data, sim.index
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
+    groups = np.zeros(6, dtype=np.uint8)
+    groups[[0, BALL_GROUP, ROBOT_COLLISION_GROUP]] = 1
+    rot, pos = d.xmat[torso].reshape(3, 3), d.xpos[torso]
+    cam = pos + rot @ np.asarray(mount.pos)
+    axis = rot @ mount.optical_axis()
+    b = ix.ball_qpos.start
+    saved = d.qpos[b : b + 3].copy()
+    frames = []
+    for dist in np.linspace(3.5, 0.4, n):
+        d.qpos[b : b + 3] = cam + dist * axis + np.array([0.0, 0.25 * np.sin(dist), 0.0])
+        mujoco.mj_forward(m, d)
+        frames.append(mount_views(m, d, torso, mount, camera.depth_intrinsics, camera.color_intrinsics,
+                                  camera.depth_to_color, groups))
+    d.qpos[b : b + 3] = saved
+    mujoco.mj_forward(m, d)
+    return frames
+
+
+def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None):
+    """The G1 in dry run beside ``sim``, its camera the RealSense path (software D435i, or ``bag``)."""
+    import time
+
+    from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
+    from pacman_rl.deploy.reprojection import CameraMount
+    from pacman_rl.deploy.unitree import G1LowLevel
+
+    mount = CameraMount.parse(mount_name)
+    clock = lambda: float(sim.data.time)  # noqa: E731 - the robot's clock in a dry run
+    if bag is not None:
+        camera = HeadCamera(RealSenseCamera(bag=bag, clock=clock), meta["depth"], mount)
+        return G1LowLevel(meta, dry_run=True, sim=sim, camera=camera), camera, "recording " + Path(bag).name
+    device = SoftwareD435()
+    frames = flight_frames(sim, mount, device)
+    k = [0]
+
+    def feed() -> None:
+        device.push(*frames[k[0] % len(frames)], time.time() * 1e3)
+        k[0] += 1
+
+    class FedG1(G1LowLevel):
+        def send_targets(self, q_target) -> None:
+            super().send_targets(q_target)
+            feed()  # the camera's next frame arrives while the robot moves (not timed)
+
+    source = RealSenseCamera(RealSenseMode(), device=device.device, clock=clock)
+    for _ in range(2):
+        feed()
+    time.sleep(0.05)
+    camera = HeadCamera(source, meta["depth"], mount)
+    dev = f"software D435i {device.depth_intrinsics.width}x{device.depth_intrinsics.height}@{device.fps}"
+    return FedG1(meta, dry_run=True, sim=sim, camera=camera), camera, dev
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
@@ -57,30 +133,49 @@ def main(argv=None) -> None:
     ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
                     help="a state policy's ball: the simulator's truth, or the head camera through estimator.py")
     ap.add_argument("--filter", action="store_true", help="the +filter (Joint-CBF projection) on every target")
+    ap.add_argument("--camera", default="sim", choices=["sim", "realsense"],
+                    help="the simulator's camera, or the real camera path (pyrealsense2) at 848 x 480")
+    ap.add_argument("--camera-mount", default="d435i_trained_pose",
+                    help="--camera realsense: the mount the frames are rendered from and reprojected through")
+    ap.add_argument("--camera-bag", default=None, help="--camera realsense: replay this recording instead")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
+    from pacman_rl.contract import load_policy
     from pacman_rl.deploy.loop import DeployLoop
     from pacman_rl.deploy.mujoco_backend import MujocoBackend
     from pacman_rl.envs.launcher import seeded_throws
 
     cell = {"fixed_camera": "link_cbf_fixedcam", "state": "link_cbf_state",
             "gimbal": "link_cbf_gimbal"}[args.perception]
+    camera, camera_name, stage_ms = None, "simulator 64x36", {}
     with tempfile.TemporaryDirectory() as tmp:
         dodge = trained_shape_export(f"{cell}.yaml", Path(tmp) / "dodge")
         walk = trained_shape_export("walk.yaml", Path(tmp) / "walk")
-        loop = DeployLoop(dodge, MujocoBackend(gimbal=args.perception == "gimbal"), walk, realtime=False,
-                          ball_source=args.ball_source, barrier_filter=args.filter)
+        sim = MujocoBackend(gimbal=args.perception == "gimbal")
+        backend = sim
+        if args.camera == "realsense":
+            backend, camera, camera_name = realsense_backend(load_policy(dodge)[1], sim, args.camera_mount,
+                                                             args.camera_bag)
+        loop = DeployLoop(dodge, backend, walk, realtime=False, ball_source=args.ball_source,
+                          barrier_filter=args.filter)
         seconds = args.steps * loop.dt
         times = list(np.arange(1.0, seconds, 3.0))
         stats = loop.run(seconds, seeded_throws(len(times), 0), times)
+        if camera is not None:
+            stage_ms = {key: round(v, 3) for key, v in camera.mean_timings().items()}
+            stage_ms["frame_pairs"] = camera.frames
+            stage_ms["coverage_2m"] = round(camera.coverage((2.0,))[0].fraction, 3)
     lat = 1e3 * np.array(stats.latencies)
-    row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter, "steps": len(lat),
-           "mean_ms": round(float(lat.mean()), 3),
+    row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter,
+           "camera": camera_name + (f", mount {args.camera_mount}" if camera is not None else ""),
+           "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
            "p99_ms": round(float(np.percentile(lat, 99)), 3), "worst_ms": round(float(lat.max()), 3),
            "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "mode_switches": stats.switches,
            "throws": stats.throws, "machine": f"{platform.processor() or platform.machine()}, torch "
                                              f"{torch.__version__}, {torch.get_num_threads()} thread"}
+    if stage_ms:
+        row["camera_stage_ms"] = stage_ms
     print(json.dumps(row))
 
 

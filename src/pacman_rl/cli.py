@@ -25,13 +25,15 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _run(fn, args) -> None:
+    from pacman_rl.deploy.realsense import CameraError
     from pacman_rl.sim.scene import AssetError
 
     _quiet(getattr(args, "verbose", False))
     _set_threads()
     try:
         fn(args)
-    except (ConfigError, AssetError, FileNotFoundError, FileExistsError, NotImplementedError, ValueError) as err:
+    except (ConfigError, AssetError, CameraError, FileNotFoundError, FileExistsError, NotImplementedError,
+            ValueError) as err:
         _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
 
 
@@ -216,6 +218,24 @@ def play_main(argv=None) -> None:
                     help="+filter: send the Joint-CBF projection of each target (needs a ball: --ball-source)")
     ap.add_argument("--record", default=None, metavar="OUT.rrd",
                     help="rerun log of targets, depth, mode, gates (and the true and estimated ball)")
+    ap.add_argument("--camera", default="sim", choices=["sim", "realsense"],
+                    help="unitree backend: the head camera: the simulated G1's (dry run; none on the real G1) or a "
+                         "RealSense D435/D435i (deploy/realsense.py: aligned depth + RGB, --ball-color segmentation, "
+                         "reprojected into the trained camera)")
+    ap.add_argument("--camera-bag", default=None, metavar="FILE",
+                    help="--camera realsense: replay this recording (.db3, or an older .bag) instead of the camera, "
+                         "paced by the robot's clock")
+    ap.add_argument("--camera-record", default=None, metavar="FILE.db3",
+                    help="--camera realsense: record the camera's depth and RGB to this file")
+    ap.add_argument("--camera-mount", default="g1_head_d435i", metavar="NAME|x,y,z,roll,pitch,yaw",
+                    help="--camera realsense: the camera's pose on the torso link: g1_head_d435i (the default: the "
+                         "G1's head camera, Unitree's URDF), d435i_trained_pose, zed_mini_like, or x,y,z (m), roll, "
+                         "pitch, yaw (degrees, URDF convention)")
+    ap.add_argument("--camera-mode", default="848x480@60", metavar="WxH@FPS[,CWxCH]",
+                    help="--camera realsense: depth (and RGB) size and rate (default 848x480@60)")
+    ap.add_argument("--camera-serial", default=None, help="--camera realsense: which camera (default: the only one)")
+    ap.add_argument("--ball-color", default="orange", metavar="NAME[,NAME]",
+                    help="--camera realsense: the ball's colour presets for the RGB segmenter (deploy/segmenter.py)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
@@ -224,6 +244,7 @@ def play_main(argv=None) -> None:
         from pacman_rl.envs.launcher import seeded_throws
 
         meta = load_policy(args.policy)[1]
+        _check_camera_flags(args)
         sim = None
         if args.backend == "mujoco" or args.dry_run:
             from pacman_rl.deploy.mujoco_backend import MujocoBackend
@@ -234,9 +255,11 @@ def play_main(argv=None) -> None:
         else:
             from pacman_rl.deploy.unitree import SDK_SOURCE, G1LowLevel, SDKMissingError
 
+            camera = sim.camera if sim is not None else None
+            if args.camera == "realsense":
+                camera = _realsense_camera(args, meta, sim)
             try:
-                backend = G1LowLevel(meta, dry_run=args.dry_run, sim=sim,
-                                     camera=sim.camera if sim is not None else None)
+                backend = G1LowLevel(meta, dry_run=args.dry_run, sim=sim, camera=camera)
             except SDKMissingError as err:
                 raise ValueError(f"--backend unitree needs unitree_sdk2py to drive the robot ({err.missing} not "
                                  f"importable): install it from {SDK_SOURCE}, or pass --dry-run to check every "
@@ -253,3 +276,42 @@ def play_main(argv=None) -> None:
         print(stats.summary())
 
     _run(run, ap.parse_args(argv))
+
+
+def _check_camera_flags(args) -> None:
+    """One line for a camera flag that cannot apply."""
+    if args.camera == "realsense" and args.backend != "unitree":
+        raise ValueError("--camera realsense is the G1's head camera: use it with --backend unitree (add --dry-run "
+                         "to run it beside a simulated G1, e.g. replaying a recording with --camera-bag)")
+    if args.camera != "realsense":
+        given = [flag for flag, value in (("--camera-bag", args.camera_bag), ("--camera-record", args.camera_record),
+                                          ("--camera-serial", args.camera_serial)) if value is not None]
+        if given:
+            raise ValueError(f"{given[0]} needs --camera realsense")
+    if args.camera_bag is not None and (args.camera_record is not None or args.camera_serial is not None):
+        raise ValueError("--camera-bag replays a recording: it takes no --camera-record or --camera-serial")
+
+
+def _realsense_camera(args, meta: dict, sim):
+    """The ``HeadCamera`` of ``--camera realsense``: its stamps on the robot's clock (the simulated G1's
+    time in a dry run beside one, else ``time.monotonic``, as ``G1LowLevel.read_state``)."""
+    import time
+
+    from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode
+    from pacman_rl.deploy.reprojection import CameraMount
+    from pacman_rl.deploy.segmenter import ColorSegmenter
+
+    mount = CameraMount.parse(args.camera_mount)
+    mode = RealSenseMode.parse(args.camera_mode)
+    segmenter = ColorSegmenter(tuple(c.strip() for c in args.ball_color.split(",") if c.strip()))
+    clock = (lambda: float(sim.data.time)) if sim is not None else time.monotonic
+    source = RealSenseCamera(mode, bag=args.camera_bag, record=args.camera_record, serial=args.camera_serial,
+                             clock=clock)
+    try:
+        camera = HeadCamera(source, meta["depth"], mount, segmenter)
+    except BaseException:
+        source.close()
+        raise
+    print(camera.coverage_line(), flush=True)
+    return camera
+

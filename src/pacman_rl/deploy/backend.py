@@ -84,8 +84,10 @@ class RobotBackend(ABC):
         """The ball relative to the pelvis (``BALL_STATE``)."""
         raise NotImplementedError(f"{self.name} has no ball-state source")
 
-    def camera(self) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W) depth in metres and (H, W) bool ball mask (``DEPTH_CAMERA``)."""
+    def camera(self) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, float]:
+        """(H, W) depth in metres and (H, W) bool ball mask (``DEPTH_CAMERA``), taken now; or with a third
+        item, the capture time on ``read_state``'s clock, s (a real camera: the perception node then
+        gates its staleness). The image spans the camera field of view the policy was trained with."""
         raise NotImplementedError(f"{self.name} has no depth camera")
 
     def gimbal_angle(self) -> float:

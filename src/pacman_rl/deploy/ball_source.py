@@ -58,7 +58,7 @@ class CameraPose:
 class EstimatorBallSource:
     """``BallState`` from the camera through the estimator, one ``update`` per control step.
 
-    ``camera``: a callable giving (depth (H, W) planar metres, ball mask (H, W) bool), the
+    ``camera``: a callable giving (depth (H, W) planar metres, ball mask (H, W) bool[, stamp]), the
     backend's ``camera``; ``fovy``: its vertical field of view, degrees; ``dt``: the control step.
     """
 
@@ -88,7 +88,7 @@ class EstimatorBallSource:
     def _image(self) -> tuple[np.ndarray, np.ndarray]:
         """One camera reading, checked: (depth (H, W), mask (H, W) bool)."""
         reading = self.read()
-        if not isinstance(reading, (tuple, list)) or len(reading) != 2 or reading[1] is None:
+        if not isinstance(reading, (tuple, list)) or len(reading) not in (2, 3) or reading[1] is None:
             raise ValueError(f"the camera of {self.where} gives no ball mask: --ball-source estimator needs "
                              "(depth, mask) from a ball tracker (deploy/segmenter.py)")
         depth, mask = np.asarray(reading[0], dtype=np.float64), np.asarray(reading[1])
@@ -116,7 +116,7 @@ class EstimatorBallSource:
                gimbal_angle: float | None = None) -> BallState:
         """This step's ball state for the policy: ``state`` and the pose source's ``xy`` place the
         camera; ``image`` is this step's camera reading (read here when None)."""
-        depth, mask = self._image() if image is None else image
+        depth, mask = self._image() if image is None else image[:2]
         masked = np.where(mask & np.isfinite(depth) & (depth > 0), depth, np.inf)
         cam_pos, cam_rot, pelvis = self.pose(state, xy, gimbal_angle)
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64)).unsqueeze(0)  # noqa: E731

@@ -161,11 +161,14 @@ class DeployLoop:
             terms["ball_pos_h"], terms["ball_vel_h"] = ball.pos_h, ball.vel_h
         return terms
 
-    def _depth_frame(self, image, stamp: float):
+    def _depth_frame(self, image, now: float):
+        """The node's frame of this step's camera reading: (depth, mask) taken now, or (depth, mask,
+        stamp) with the capture time on the backend's clock (a real camera: its staleness is gated)."""
         if not self.camera:
             return None
-        depth, mask = image
-        frame, self.last_report = self.node.process(depth, mask, stamp, now=stamp)
+        depth, mask = image[0], image[1]
+        stamp = float(image[2]) if len(image) > 2 else now
+        frame, self.last_report = self.node.process(depth, mask, stamp, now=now)
         return frame
 
     # ------------------------------------------------------------------ one tick

@@ -8,6 +8,8 @@ state, the depth camera, the gimbal where the scene has one, hit and fall events
 (``substeps`` physics steps, each preceded by the release's motor model ``g1.motor_command`` when
 ``SimCfg.motor_model`` is on), so the loop's clock is the simulation's. The camera sees what the
 training renderer sees: only the ball's geom group and the robot's collision group are traced.
+``ray_cast_rgbd`` casts the same rays for any pinhole camera (a real camera's intrinsics at any pose)
+and colours them by geom, for the synthetic scenes of the real-camera path (``deploy/realsense.py``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,46 @@ from pacman_rl.envs.rewards import fall_state
 from pacman_rl.robot import g1
 from pacman_rl.rotations import projected_gravity
 from pacman_rl.sim.scene import BALL_GROUP, BALL_PARK, ROBOT_COLLISION_GROUP, SceneIndex, build_model, default_qpos
+
+
+def ray_cast_rgbd(model, data, pos_w, rot_w: np.ndarray, pinhole, groups: np.ndarray | None = None,
+                  exclude_body: int = -1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pinhole camera's view by ray casting (``mj_multiRay``): (planar depth (H, W) m along the optical
+    axis, 0 where no geom is hit; RGB (H, W, 3) uint8, each pixel its geom's ``rgba``, black where
+    none; geom id (H, W), −1 where none).
+
+    ``pos_w`` (3,) and ``rot_w`` (3, 3, world ← optical: x right, y down, z forward) place the camera;
+    ``pinhole`` is a ``deploy.reprojection.Pinhole`` (one ray through each pixel centre); ``groups``:
+    the geom groups traced (None: all)."""
+    rays = pinhole.rays().reshape(-1, 3)
+    unit = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    vec = np.ascontiguousarray((unit @ np.asarray(rot_w, dtype=np.float64).T).reshape(-1))
+    n = unit.shape[0]
+    geomid = np.zeros(n, dtype=np.int32)
+    dist = np.zeros(n, dtype=np.float64)
+    mujoco.mj_multiRay(model, data, np.asarray(pos_w, dtype=np.float64), vec, groups, 1, exclude_body, geomid, dist,
+                       None, n, mujoco.mjMAXVAL)
+    hit = geomid >= 0
+    depth = np.where(hit, dist * unit[:, 2], 0.0).reshape(pinhole.height, pinhole.width)
+    rgb = np.zeros((n, 3), dtype=np.uint8)
+    rgb[hit] = np.round(255 * model.geom_rgba[geomid[hit], :3]).astype(np.uint8)
+    return depth, rgb.reshape(pinhole.height, pinhole.width, 3), geomid.reshape(pinhole.height, pinhole.width)
+
+
+def mount_views(model, data, body: int, mount, depth_pinhole, color_pinhole, depth_to_color,
+                groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """What an RGB-D camera on ``mount`` (a ``deploy.reprojection.CameraMount`` on body ``body``) sees:
+    (planar depth (H, W) m of its depth camera, 0 = no return; RGB (H', W', 3) uint8 of its colour
+    camera, placed by ``depth_to_color`` = (R, t), colour ← depth), both by ``ray_cast_rgbd``."""
+    rot_b, pos_b = data.xmat[body].reshape(3, 3), data.xpos[body]
+    rot_d = rot_b @ mount.rotation()
+    pos_d = pos_b + rot_b @ np.asarray(mount.pos, dtype=np.float64)
+    r, t = (np.asarray(a, dtype=np.float64) for a in depth_to_color)
+    rot_c = rot_d @ r.T  # world ← colour
+    pos_c = pos_d - rot_c @ t
+    depth = ray_cast_rgbd(model, data, pos_d, rot_d, depth_pinhole, groups)[0]
+    rgb = ray_cast_rgbd(model, data, pos_c, rot_c, color_pinhole, groups)[1]
+    return depth, rgb
 
 
 class MujocoBackend(RobotBackend):

@@ -79,6 +79,15 @@ class GateConfig:
             raise ValueError(f"GateConfig.looming_min_frames: {self.looming_min_frames}, expected ≥ 2")
 
 
+def pool_factor(meta_depth: dict, gates: GateConfig | None = None) -> int:
+    """The deploy pooling factor k of a policy's ``depth`` block: ``gates.pool_factor`` if set, else the
+    policy's ``supersample`` when > 1, else 4 (the node reduces its input to (9k, 16k) first)."""
+    if gates is not None and gates.pool_factor:
+        return int(gates.pool_factor)
+    trained_k = int(meta_depth.get("supersample", 1))
+    return trained_k if trained_k > 1 else 4
+
+
 @dataclass
 class GateReport:
     """What the node decided about one input, and the numbers it decided on."""
@@ -122,8 +131,7 @@ class PerceptionNode:
         if (int(meta_depth.get("width", FRAME_W)), int(meta_depth.get("height", FRAME_H))) != (FRAME_W, FRAME_H):
             raise ValueError(f"policy depth frame {meta_depth.get('width')}×{meta_depth.get('height')}, "
                              f"this node builds {FRAME_W}×{FRAME_H}")
-        trained_k = int(meta_depth.get("supersample", 1))
-        self.factor = self.gates.pool_factor or (trained_k if trained_k > 1 else 4)
+        self.factor = pool_factor(meta_depth, self.gates)
         self.percentile = float(meta_depth["pool_percentile"])
         self._far_frame = np.ones((FRAME_H, FRAME_W), dtype=np.float32)
         self.reset()

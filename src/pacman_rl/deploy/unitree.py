@@ -185,8 +185,10 @@ class G1LowLevel(RobotBackend):
                  state_timeout: float = 1.0, camera=None, ball_source=None, sim: RobotBackend | None = None):
         """
         dry_run: pack and validate without the SDK and without sending.
-        camera: a callable giving (depth (H, W) m, ball mask (H, W) bool) — the head camera with its
-            ball tracker (or a recorded or simulated stream); gives the ``depth_camera`` capability.
+        camera: a callable giving (depth (H, W) m, ball mask (H, W) bool[, capture time on this
+            backend's clock, s]) in the trained camera's field of view — the head camera with its ball
+            tracker (``deploy.realsense.HeadCamera``: a D435i or a recording of one, reprojected into
+            the trained camera), or a simulated stream; gives the ``depth_camera`` capability.
         ball_source: a callable giving a ``BallState`` (an external ball tracker): ``ball_state``.
         sim: dry run only — a simulated robot standing in for the hardware: its state is read, and
             every packed and validated command's targets are applied to it.
@@ -351,7 +353,7 @@ class G1LowLevel(RobotBackend):
                           gyro=np.array(s.imu_state.gyroscope, dtype=np.float64), stamp=time.monotonic(),
                           tau_est=np.array([m.tau_est for m in motors]))
 
-    def camera(self) -> tuple[np.ndarray, np.ndarray]:
+    def camera(self):
         if self._camera is None:
             return super().camera()
         return self._camera()
@@ -382,6 +384,9 @@ class G1LowLevel(RobotBackend):
         if self._closed:
             return
         self._closed = True
+        close_camera = getattr(self._camera, "close", None)  # a real camera: stop it, finish its recording
+        if callable(close_camera):
+            close_camera()
         if self.dry_run and self.sim is not None:  # the stand-in robot is not put limp
             self.sim.close()
             return
