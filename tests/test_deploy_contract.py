@@ -177,6 +177,7 @@ import pacman_rl.contract, pacman_rl.switch, pacman_rl.estimator
 import pacman_rl.deploy.backend, pacman_rl.deploy.observation, pacman_rl.deploy.perception_node
 import pacman_rl.deploy.pose, pacman_rl.deploy.segmenter, pacman_rl.deploy.unitree, pacman_rl.deploy.loop
 import pacman_rl.deploy.ball_source, pacman_rl.deploy.joint_filter
+import pacman_rl.deploy.reprojection, pacman_rl.deploy.realsense
 assert not any(m.split('.')[0] in ('warp', 'mujoco_warp') for m in sys.modules)
 print('ok')
 """

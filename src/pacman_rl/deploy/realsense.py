@@ -257,7 +257,7 @@ class RealSenseCamera:
         self._align = rs.align(rs.stream.depth if self.mode.align_to == "depth" else rs.stream.color)
         self._pointcloud = rs.pointcloud()
         self._last_number = -1
-        self._lone: list = [None, None]
+        self._lone: list[list] = [[], []]
         self._partner = None
         self._composer = rs.processing_block(self._compose)
         self._composed = rs.frame_queue(1, keep_frames=True)
@@ -321,6 +321,9 @@ class RealSenseCamera:
         pipe, cfg = rs.pipeline(), rs.config()
         try:
             cfg.enable_device_from_file(str(bag), repeat_playback=False)
+            # not real time from the first frame on: started in real time, the playback runs ahead of a
+            # slow first read and the pipeline drops the first frames (seen: frame 0 in half the starts)
+            cfg.resolve(rs.pipeline_wrapper(pipe)).get_device().as_playback().set_real_time(False)
             profile = pipe.start(cfg)
         except RuntimeError as err:
             reason = _first_line(err).split("Reason: ")[-1]
@@ -344,7 +347,7 @@ class RealSenseCamera:
         device = profile.get_device()
         self.name = f"{describe(device)} recorded in {bag.name}"
         self._playback = device.as_playback()
-        self._playback.set_real_time(False)
+        self._playback.set_real_time(False)  # (the same device: already so)
         self._duration_ns = self._playback.get_duration().total_seconds() * 1e9
         self._pending = None
         self._ended = False
@@ -358,28 +361,38 @@ class RealSenseCamera:
         None. The syncer pairs depth with RGB, except while it is still learning the streams (the first
         frames) and when a frame misses its match window: those come alone. A replaying pipeline gives
         the newest frame of each stream, so it sometimes pairs a new depth frame with the previous RGB
-        one. Only frames whose timestamps are within half a frame period form a pair; lone frames
-        wait here for their partner and are joined with the SDK's ``allocate_composite_frame``."""
+        one. Only frames whose timestamps are within half a frame period form a pair; the others wait
+        here (the last few of each stream) for their partner, joined with the SDK's
+        ``allocate_composite_frame``. A pair older than the last one given is dropped."""
         if not frames:
             return None
         frames = frames.as_frameset()
         depth, color = frames.get_depth_frame(), frames.get_color_frame()
         if not (depth and color and abs(depth.get_timestamp() - color.get_timestamp()) <= self._pair_ms):
-            if depth:
-                self._lone[0] = depth
-            if color:
-                self._lone[1] = color
-            depth, color = self._lone
-            if depth is None or color is None or abs(depth.get_timestamp() - color.get_timestamp()) > self._pair_ms:
+            for i, f in enumerate((depth, color)):
+                if f and all(g.get_frame_number() != f.get_frame_number() for g in self._lone[i]):
+                    self._lone[i] = [*self._lone[i], f][-4:]
+            frames = self._match()
+            if frames is None:
                 return None
-            self._lone = [None, None]
-            self._partner = color
-            self._composer.invoke(depth)
-            frames = self._composed.wait_for_frame(1000).as_frameset()
-            self._partner = None
-        if frames.get_depth_frame().get_frame_number() == self._last_number:
+            depth, color = frames.get_depth_frame(), frames.get_color_frame()
+        # what waits for a partner and is not newer than this pair never pairs any more
+        for i, f in enumerate((depth, color)):
+            self._lone[i] = [g for g in self._lone[i] if g.get_timestamp() > f.get_timestamp()]
+        if depth.get_frame_number() <= self._last_number:
             return None
         return frames
+
+    def _match(self):
+        """The oldest waiting depth frame with a waiting RGB frame of its time, as one frameset, or None."""
+        for depth in self._lone[0]:
+            for color in self._lone[1]:
+                if abs(depth.get_timestamp() - color.get_timestamp()) <= self._pair_ms:
+                    self._partner = color
+                    self._composer.invoke(depth)
+                    self._partner = None
+                    return self._composed.wait_for_frame(1000).as_frameset()
+        return None
 
     def _compose(self, depth, source) -> None:
         source.frame_ready(source.allocate_composite_frame([depth, self._partner]))
