@@ -56,7 +56,8 @@ def main(argv=None) -> None:
     trained = TrainedCamera(args.fovy, args.pitch, 64, 36)
     hfov = 2 * math.degrees(math.atan(16 / 9 * math.tan(math.radians(args.fovy) / 2)))
     print(f"trained camera: {hfov:.1f}° x {args.fovy:g}°, {args.pitch:g}° up at {trained.mount.pos} on the torso")
-    print("| mount | camera | its optical axis | planar depth | trained view seen | horizontal seen (+ right) | vertical seen (+ up) |")
+    print("| mount | camera | its optical axis | planar depth | trained view seen | horizontal seen (+ right) "
+          "| vertical seen (+ up) |")
     print("|---|---|---|---:|---:|---|---|")
     for name, (label, depth, color, d2c) in CAMERAS.items():
         mount = MOUNTS[name]

@@ -261,13 +261,16 @@ def test_the_shipped_g1_mount_sees_no_ball_of_the_trained_view(scene):
     depth_pin, color_pin = D435I_424
     device = SoftwareD435(depth_pin, color_pin)
     source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device)
-    mount = MOUNTS["g1_head_d435i"]
+    mount, head = MOUNTS["g1_head_d435i"], None
     for k, pos in enumerate([(2.0, 0.0, 1.5), (0.8, 0.0, 0.3)]):
         scene.place(pos, 0.1)
         depth, rgb = scene.views(mount, depth_pin, color_pin)
         device.push(depth, rgb, time.time() * 1e3)
-        head = HeadCamera(source, META, mount) if k == 0 else head
-        image = head._last if k == 0 else _fresh(head)
+        if head is None:
+            head = HeadCamera(source, META, mount)
+            image = head._last
+        else:
+            image = _fresh(head)
         seen = head.segmenter(source.last.rgb, source.last.depth_m).any()
         assert seen == (k == 1)  # the D435i sees the low ball only
         assert (scene.trained_frame() < 1).any() == (k == 0)  # the trained camera sees the high ball only
@@ -288,11 +291,11 @@ def recording(tmp_path_factory, scene):
     depth_pin, color_pin = D435I_424
     device = SoftwareD435(depth_pin, color_pin)
     source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device, record=path)
-    live, head = [], None
+    live, head, t0 = [], None, time.time() * 1e3
     for k in range(6):
         scene.place((3.0 - 0.3 * k, 0.1 * k, 1.6 - 0.05 * k), 0.1)
         depth, rgb = scene.views(TEST_MOUNT, depth_pin, color_pin)
-        device.push(depth, rgb, time.time() * 1e3)
+        device.push(depth, rgb, t0 + k * 1e3 / 60)  # captured at 60 Hz, however long the rendering takes
         if head is None:
             head = HeadCamera(source, META, TEST_MOUNT)
             image = head._last
@@ -300,7 +303,6 @@ def recording(tmp_path_factory, scene):
             image = _fresh(head)
         f = source.last
         live.append((f.frame_number, f.depth_m.copy(), f.rgb.copy(), node_frame(image)[0]))
-        time.sleep(1 / 60)
     source.close()
     return path, live
 
@@ -319,7 +321,7 @@ def test_a_recording_replays_the_same_frames_then_goes_stale(recording):
     head = HeadCamera(source, META, TEST_MOUNT)
     node = PerceptionNode(META)
     replayed, reasons, t0 = [], [], now[0]
-    for step in range(80):  # 1.6 s of control steps at 50 Hz
+    for step in range(40):  # 0.8 s of control steps at 50 Hz
         image = head() if step else head._last
         frame, report = node.process(*image, now=now[0])
         if head.frames > len(replayed):
@@ -328,11 +330,12 @@ def test_a_recording_replays_the_same_frames_then_goes_stale(recording):
         reasons.append(report.reason)
         now[0] += 0.02
     assert [r[0] for r in replayed] == [lv[0] for lv in live]
-    for (_, depth, rgb, frame, stamp), (_, depth_l, rgb_l, frame_l) in zip(replayed, live):
+    for (_, depth, rgb, frame, _), (_, depth_l, rgb_l, frame_l) in zip(replayed, live):
         np.testing.assert_array_equal(depth, depth_l)
         np.testing.assert_array_equal(rgb, rgb_l)
         np.testing.assert_array_equal(frame, frame_l)
-        assert t0 <= stamp <= t0 + 1.6
+    stamps = [r[4] - t0 for r in replayed]
+    np.testing.assert_allclose(stamps, np.arange(6) / 60, atol=1e-6)  # the recorded times, on the robot's clock
     assert (replayed[-1][3] < 1).any()  # the last frame shows the ball
     assert "stale_hold" in reasons and reasons[-1] == "stale_far"
     assert reasons.index("stale_hold") > reasons.index("ok")
@@ -368,28 +371,36 @@ def test_a_stale_or_silent_camera_is_held_then_blanked(scene):
     so an old frame is stale as it arrives, and a camera that stops sending goes stale by the robot's clock."""
     from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
 
-    now = [50.0]
+    now, wall = [50.0], 1.7e9  # the robot's clock and the host's (fake: frames' ages are exact)
     device = SoftwareD435(*D435I_424)
-    source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device, clock=lambda: now[0])
+    source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device, clock=lambda: now[0],
+                             wall_clock=lambda: wall)
     scene.place((2.0, 0.0, 1.5))
     depth, rgb = scene.views(TEST_MOUNT, *D435I_424)
-    device.push(depth, rgb, time.time() * 1e3)
+    device.push(depth, rgb, wall * 1e3)
     head = HeadCamera(source, META, TEST_MOUNT)
     node = PerceptionNode(META)
-    assert head._last[2] == pytest.approx(now[0], abs=0.05)  # its age (transport only) on the robot's clock
+    assert head._last[2] == now[0]  # captured now: age 0 on the host's clock, put on the robot's
     assert node.process(*head._last, now=now[0])[1].reason == "ok"
-    reasons = []
+    reasons, ages = [], []
     for _ in range(40):  # the camera stops: 0.8 s of control steps with no new frame
         now[0] += 0.02
-        reasons.append(node.process(*head(), now=now[0])[1].reason)
-    assert reasons[0] == "repeat" and "stale_hold" in reasons and reasons[-1] == "stale_far"
-    device.push(depth, rgb, (time.time() - 0.3) * 1e3)  # a frame captured 0.3 s ago
+        image = head()
+        reasons.append(node.process(*image, now=now[0])[1].reason)
+        ages.append(now[0] - image[2])
+    expect = ["repeat" if a <= 0.1 else "stale_hold" if a <= 0.6 else "stale_far" for a in ages]
+    assert reasons == expect and reasons[-1] == "stale_far"  # held past 0.1 s, blank past 0.1 + 0.5 s
+    device.push(depth, rgb, (wall - 0.3) * 1e3)  # a frame captured 0.3 s ago
     image = _fresh(head)
-    assert now[0] - image[2] == pytest.approx(0.3, abs=0.05)
+    assert now[0] - image[2] == pytest.approx(0.3, abs=1e-6)
     _, report = PerceptionNode(META).process(*image, now=now[0])
     assert report.stale and report.reason == "stale_hold"
-    device.push(depth, rgb, 1e6, domain="hardware_clock")  # a camera clock: anchored on arrival
-    assert _fresh(head)[2] == pytest.approx(now[0], abs=0.05)
+    now[0] += 0.02
+    device.push(depth, rgb, 5e5, domain="hardware_clock")  # the camera's own clock: tied to the robot's on arrival
+    assert _fresh(head)[2] == pytest.approx(now[0], abs=1e-6)
+    now[0] += 1 / 60
+    device.push(depth, rgb, 5e5 + 1e3 / 60, domain="hardware_clock")
+    assert _fresh(head)[2] == pytest.approx(now[0], abs=1e-6)
     source.close()
 
 
