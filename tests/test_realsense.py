@@ -488,3 +488,38 @@ def test_pacman_play_replays_a_recording_on_the_dry_run_g1(tmp_path, recording, 
             play_main(base + argv)
         err = capsys.readouterr().err.strip().splitlines()
         assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith(message), err
+
+
+class _StampedCamera(MujocoBackend):
+    """The MuJoCo robot with a camera that says when its frames were captured: ``lag`` s ago."""
+
+    def __init__(self, lag: float):
+        super().__init__(image_size=(64, 36))
+        self.lag = lag
+
+    def camera(self):
+        depth, mask = super().camera()
+        return depth, mask, float(self.data.time) - self.lag
+
+
+@pytest.mark.parametrize("perception", ["fixed_camera", "state"])
+def test_the_loop_gates_a_cameras_own_stamps(tmp_path, perception):
+    """A camera giving (depth, mask, capture time): the loop's perception node judges the frame's age
+    against the robot's clock (fresh: gated as usual; 0.3 s old: held as stale), and the estimator of a
+    state policy (--ball-source estimator) takes the same three-part reading."""
+    from pacman_rl.deploy.loop import DeployLoop
+
+    cfg = load_config("base.yaml", [f"env.perception={perception}", "env.camera.supersample=4"])
+    layout = actor_layout(4, perception)
+    dim = max(s.stop for s in layout.values())
+    torch.jit.script(LinearPolicy(dim, 0.01)).save(str(tmp_path / "policy.pt"))
+    (tmp_path / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, dim, 0)))
+    for lag, stale in ((0.0, False), (0.3, True)):
+        source = "estimator" if perception == "state" else "truth"
+        loop = DeployLoop(tmp_path, _StampedCamera(lag), realtime=False, ball_source=source)
+        for _ in range(3):
+            loop.step()
+        if perception == "fixed_camera":
+            assert loop.last_report.stale is stale and loop.last_report.age == pytest.approx(lag)
+        else:
+            assert loop.estimator.estimate is not None
