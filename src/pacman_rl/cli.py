@@ -261,16 +261,24 @@ def play_main(argv=None) -> None:
             try:
                 backend = G1LowLevel(meta, dry_run=args.dry_run, sim=sim, camera=camera)
             except SDKMissingError as err:
+                _close_camera(camera)
                 raise ValueError(f"--backend unitree needs unitree_sdk2py to drive the robot ({err.missing} not "
                                  f"importable): install it from {SDK_SOURCE}, or pass --dry-run to check every "
                                  "command against a simulated G1 without it") from None
+            except BaseException:
+                _close_camera(camera)
+                raise
         recorder = None
-        if args.record:
-            from pacman_rl.viz.record import LoopRecorder
+        try:
+            if args.record:
+                from pacman_rl.viz.record import LoopRecorder
 
-            recorder = LoopRecorder(args.record)
-        loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime, recorder=recorder,
-                          ball_source=args.ball_source, barrier_filter=args.barrier_filter)
+                recorder = LoopRecorder(args.record)
+            loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime,
+                              recorder=recorder, ball_source=args.ball_source, barrier_filter=args.barrier_filter)
+        except BaseException:  # the loop never ran: stop a real camera (its recording), command nothing
+            _close_camera(getattr(backend, "_camera", None))
+            raise
         times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary())
@@ -290,6 +298,12 @@ def _check_camera_flags(args) -> None:
             raise ValueError(f"{given[0]} needs --camera realsense")
     if args.camera_bag is not None and (args.camera_record is not None or args.camera_serial is not None):
         raise ValueError("--camera-bag replays a recording: it takes no --camera-record or --camera-serial")
+
+
+def _close_camera(camera) -> None:
+    close = getattr(camera, "close", None)
+    if callable(close):
+        close()
 
 
 def _realsense_camera(args, meta: dict, sim):
