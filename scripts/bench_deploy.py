@@ -19,7 +19,7 @@ otherwise idle machine; ``taskset -c 0`` pins it to one core.
 ``--camera realsense``: the robot's real camera path instead of the simulator's camera: the G1
 backend in dry run beside the simulated robot, its camera a ``HeadCamera`` reading a D435i through
 pyrealsense2 — a software device (``SoftwareD435``: the nominal D435i's 848 × 480 depth and RGB at
-60 Hz) fed, after each step's target (outside the timed part, as a camera's USB transfer is), the
+60 Hz, or ``--camera-mode``) fed, after each step's target (outside the timed part, as a camera's USB transfer is), the
 next of 40 frame pairs pre-rendered by ray casting the simulated scene from ``--camera-mount`` as a
 ball flies from 3.5 m to the robot's head — or a recording (``--camera-bag``), paced by the
 simulation's clock. Each step then pays for the syncer, alignment, segmentation, the SDK's point
@@ -91,12 +91,13 @@ def flight_frames(sim, mount, camera, n: int = 40):
     return frames
 
 
-def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None):
-    """The G1 in dry run beside ``sim``, its camera the RealSense path (software D435i, or ``bag``)."""
+def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_text: str = "848x480@60"):
+    """The G1 in dry run beside ``sim``, its camera the RealSense path (a software D435i with the
+    datasheet's fields of view at ``mode_text``, or ``bag``)."""
     import time
 
     from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
-    from pacman_rl.deploy.reprojection import CameraMount
+    from pacman_rl.deploy.reprojection import CameraMount, Pinhole
     from pacman_rl.deploy.unitree import G1LowLevel
 
     mount = CameraMount.parse(mount_name)
@@ -104,7 +105,9 @@ def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None):
     if bag is not None:
         camera = HeadCamera(RealSenseCamera(bag=bag, clock=clock), meta["depth"], mount)
         return G1LowLevel(meta, dry_run=True, sim=sim, camera=camera), camera, "recording " + Path(bag).name
-    device = SoftwareD435()
+    mode = RealSenseMode.parse(mode_text)
+    device = SoftwareD435(Pinhole.from_fov(mode.width, mode.height, 87.0, 58.0),
+                          Pinhole.from_fov(*mode.color_size, 69.4, 42.5), fps=mode.fps)
     frames = flight_frames(sim, mount, device)
     k = [0]
 
@@ -117,7 +120,7 @@ def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None):
             super().send_targets(q_target)
             feed()  # the camera's next frame arrives while the robot moves (not timed)
 
-    source = RealSenseCamera(RealSenseMode(), device=device.device, clock=clock)
+    source = RealSenseCamera(mode, device=device.device, clock=clock)
     for _ in range(2):
         feed()
     time.sleep(0.05)
@@ -138,6 +141,7 @@ def main(argv=None) -> None:
     ap.add_argument("--camera-mount", default="d435i_trained_pose",
                     help="--camera realsense: the mount the frames are rendered from and reprojected through")
     ap.add_argument("--camera-bag", default=None, help="--camera realsense: replay this recording instead")
+    ap.add_argument("--camera-mode", default="848x480@60", help="--camera realsense: the software D435i's mode")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -156,7 +160,7 @@ def main(argv=None) -> None:
         backend = sim
         if args.camera == "realsense":
             backend, camera, camera_name = realsense_backend(load_policy(dodge)[1], sim, args.camera_mount,
-                                                             args.camera_bag)
+                                                             args.camera_bag, args.camera_mode)
         loop = DeployLoop(dodge, backend, walk, realtime=False, ball_source=args.ball_source,
                           barrier_filter=args.filter)
         seconds = args.steps * loop.dt

@@ -217,7 +217,9 @@ class RealSenseFrame:
     image_to_depth: tuple[np.ndarray, np.ndarray]
     """(R, t): the depth camera's optical frame ← the aligned image's (identity when aligned to depth)."""
     depth_intrinsics: Pinhole
+    """Of the depth stream (the device's calibration)."""
     color_intrinsics: Pinhole
+    """Of the RGB stream."""
     depth_to_color: tuple[np.ndarray, np.ndarray]
     """(R, t): RGB optical frame ← depth optical frame, the device's calibration."""
     _depth_frame: object = field(default=None, repr=False)
@@ -269,6 +271,8 @@ class RealSenseCamera:
         self._sensors: list = []
         self._pipeline = None
         self._recorder = None
+        self.record: Path | None = None
+        """The file being recorded to (None: not recording)."""
         self.closed = False
         if self.bag is not None:
             self._open_bag(self.bag)
@@ -296,7 +300,7 @@ class RealSenseCamera:
                 device = self._recorder = rs.recorder(str(record), device)
             except RuntimeError as err:
                 raise CameraError(f"cannot record to {record}: {_first_line(err)}") from None
-            self.record = record
+        self.record = record
         depth_sensor, depth = find_profile(device, "depth", "z16", m.width, m.height, m.fps)
         color_sensor, color = find_profile(device, "color", "rgb8", *m.color_size, m.fps)
         self._depth_to_color = _rotation(depth.get_extrinsics_to(color))

@@ -106,11 +106,17 @@ class Pinhole:
     """A camera's intrinsics in librealsense's convention (pixel (i, j)'s centre at (i, j))."""
 
     width: int
+    """Image width, px."""
     height: int
+    """Image height, px."""
     fx: float
+    """Horizontal focal length, px."""
     fy: float
+    """Vertical focal length, px."""
     ppx: float
+    """Principal point's column, px."""
     ppy: float
+    """Principal point's row, px."""
 
     @classmethod
     def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float) -> Pinhole:
@@ -159,7 +165,9 @@ class TrainedCamera:
     pitch_deg: float
     """Optical axis above the torso's x axis, degrees (``depth.pitch``)."""
     width: int
+    """Image width, px (16 × the factor)."""
     height: int
+    """Image height, px (9 × the factor)."""
 
     @classmethod
     def from_meta(cls, meta_depth: dict, factor: int) -> TrainedCamera:
