@@ -4,8 +4,8 @@
 export interface, reached through the model's ``class_name``) for an observation laid out as the
 contract says: the proprioceptive history first, then K masked depth frames of 9 × 16, newest
 first. The proprioceptive part goes through the running normaliser; the depth frames, already in
-[0, 1] with empty pixels at exactly 1, go unnormalised through two 3 × 3 convolutions (the frames
-as channels, the second with stride 2) into a small latent; the MLP head reads both. A ball a few
+[0, 1] with empty pixels at exactly 1, go unnormalised, as nearness 1 − d, through two 3 × 3
+convolutions (the frames as channels, the second with stride 2) into a small latent; the MLP head reads both. A ball a few
 pixels wide is then the same pattern wherever it is in the image, which an MLP over 576 separate
 pixels must learn pixel by pixel. The export (``as_jit``) takes the same flat observation, so
 ``policy.json``, the deploy loop and the benchmark see no difference.
@@ -22,7 +22,9 @@ from tensordict import TensorDict
 
 
 class DepthEncoder(nn.Module):
-    """(N, K·H·W) stacked depth frames → (N, latent): conv layers over the frames as channels."""
+    """(N, K·H·W) stacked depth frames → (N, latent): conv layers over the frames as channels, fed
+    the nearness ``1 − d`` (empty pixels 0, the ball a bump that grows as it nears), so the
+    convolutions see a zero background."""
 
     def __init__(self, frames: int, height: int, width: int, channels: tuple[int, ...], latent: int,
                  activation: str):
@@ -38,7 +40,7 @@ class DepthEncoder(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
-        return self.net(depth.reshape(-1, self.frames, self.height, self.width))
+        return self.net(1.0 - depth.reshape(-1, self.frames, self.height, self.width))
 
 
 class DepthConvModel(MLPModel):
