@@ -5,7 +5,8 @@
 
 For every clip: keyframed targets → whole-body IK on the project's G1 model → ``<name>.npz``
 (float32, 50 fps), its plausibility metrics (printed; the run exits 1 if a clip fails a check)
-and a contact sheet ``previews/<name>.png``. Deterministic: a rerun writes the same arrays.
+and a contact sheet ``previews/<name>.png``. Deterministic: a rerun makes the same arrays, and a
+clip whose arrays are unchanged on disk is left as it is (file and preview), so git shows no change.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
@@ -84,6 +87,20 @@ def readme(reports: list[Plausibility], frames: dict[str, int]) -> str:
     return "\n".join(lines)
 
 
+def unchanged(clip: MotionClip, path: Path) -> bool:
+    """``path`` already holds the arrays ``clip`` writes (value for value: a signed zero, which a
+    finite difference of equal frames yields either way round on another machine, equals zero), so
+    rewriting it would change only its bytes, and git would show an unchanged clip as modified."""
+    if not path.is_file():
+        return False
+    try:
+        new = clip.arrays()
+        with np.load(path, allow_pickle=False) as old:
+            return set(old.files) == set(new) and all(np.array_equal(old[k], new[k]) for k in new)
+    except Exception:  # noqa: BLE001 - an unreadable file is rewritten
+        return False
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=MOTION_DIR, help="output folder (default: the repo's motions/)")
@@ -100,23 +117,30 @@ def main() -> int:
     start = time.perf_counter()
     stand = stand_pose()
     print(Plausibility.HEADER + "   gen s")
-    failed = []
+    failed, kept = [], []
     for spec in specs:
         t0 = time.perf_counter()
         clip = generate_clip(spec, stand=stand)
-        clip.save(args.out / f"{spec.name}.npz")
-        report = check_clip(MotionClip.load(args.out / f"{spec.name}.npz"))  # what is on disk (float32)
-        if not args.no_previews:
-            write_preview(clip, args.out / "previews" / f"{spec.name}.png")
-        print(f"{report.row()}   {time.perf_counter() - t0:5.1f}", flush=True)
+        path, preview = args.out / f"{spec.name}.npz", args.out / "previews" / f"{spec.name}.png"
+        same = unchanged(clip, path)
+        if same:
+            kept.append(spec.name)
+        else:
+            clip.save(path)
+        report = check_clip(MotionClip.load(path))  # what is on disk (float32)
+        if not args.no_previews and not (same and preview.is_file()):
+            write_preview(clip, preview)
+        print(f"{report.row()}   {time.perf_counter() - t0:5.1f}{'  unchanged' if same else ''}", flush=True)
         failed += report.failures()
 
     on_disk = [MotionClip.load(f) for f in sorted(args.out.glob("*.npz"))]
     reports = [check_clip(c) for c in on_disk]
-    (args.out / "README.md").write_text(readme(reports, {c.name: c.num_frames for c in on_disk}))
+    text = readme(reports, {c.name: c.num_frames for c in on_disk})
+    if not (args.out / "README.md").is_file() or (args.out / "README.md").read_text() != text:
+        (args.out / "README.md").write_text(text)
     total = sum(r.duration for r in reports)
-    print(f"{len(specs)} clip(s) in {time.perf_counter() - start:.1f} s; {len(on_disk)} on disk in {args.out}, "
-          f"{total:.1f} s of motion at {CONTROL_FPS:g} fps")
+    print(f"{len(specs)} clip(s) in {time.perf_counter() - start:.1f} s ({len(kept)} unchanged on disk, left as they "
+          f"are); {len(on_disk)} on disk in {args.out}, {total:.1f} s of motion at {CONTROL_FPS:g} fps")
     for line in failed:
         print(f"FAIL {line}", file=sys.stderr)
     return 1 if failed else 0

@@ -4,6 +4,7 @@ fed by a simulated robot with the SDK replaced at its import boundary."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import types
@@ -35,7 +36,8 @@ def exports(tmp_path_factory):
     out = tmp_path_factory.mktemp("exports")
     for name in ("link_cbf_fixedcam", "link_cbf_state", "link_cbf_gimbal", "walk"):
         train(f"{name}.yaml", TINY, run_dir=str(out / name))
-    return {name: out / name / "export" for name in ("link_cbf_fixedcam", "link_cbf_state", "link_cbf_gimbal", "walk")}
+    yield {name: out / name / "export" for name in ("link_cbf_fixedcam", "link_cbf_state", "link_cbf_gimbal", "walk")}
+    shutil.rmtree(out, ignore_errors=True)  # module-scoped: pytest's retention policy keeps it otherwise
 
 
 # ---------------------------------------------------------------------------- capabilities

@@ -5,6 +5,7 @@ refusals (no camera, a camera without a mask, no ball source at all)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -35,7 +36,9 @@ def _export(path, perception: str, scale: float = 0.0):
 
 @pytest.fixture(scope="module")
 def state_export(tmp_path_factory):
-    return _export(tmp_path_factory.mktemp("state"), "state")
+    out = _export(tmp_path_factory.mktemp("state"), "state")
+    yield out
+    shutil.rmtree(out, ignore_errors=True)  # module-scoped: pytest's retention policy keeps it otherwise
 
 
 def test_camera_pose_from_the_robot_state_is_the_simulators():

@@ -4,6 +4,7 @@ student learning the teacher's actions, the export, and one-line errors for a wr
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -22,7 +23,8 @@ def teacher(tmp_path_factory):
     """A (barely) trained link_cbf state cell, exported as a teacher."""
     out = tmp_path_factory.mktemp("teacher")
     train("link_cbf_state.yaml", [*TINY, "train.max_iterations=1"], run_dir=str(out))
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)  # module-scoped: pytest's retention policy keeps it otherwise
 
 
 @pytest.mark.parametrize("perception", ["fixed_camera", "gimbal"])

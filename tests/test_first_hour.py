@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -42,10 +43,11 @@ def test_progress_lines_inside_long_phases(tmp_path, capsys, monkeypatch):
     from pacman_rl.rl import train as T
 
     phases = []
-    monkeypatch.setattr(T._Progress, "set", lambda self, phase: phases.append(phase))
+    monkeypatch.setattr(T._Progress, "set", lambda self, phase, note="": phases.append(phase))
     train("none_state.yaml", [*TINY, "env.num_envs=4", "train.ppo.num_steps_per_env=4", "train.max_iterations=2"],
           run_dir=str(tmp_path / "r"))
-    assert phases == [*(f"iteration 1/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 1/2: learning", None,
+    assert phases == ["building the environment", None,
+                      *(f"iteration 1/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 1/2: learning", None,
                       *(f"iteration 2/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 2/2: learning", None]
     monkeypatch.undo()
     clock = [100.0]
@@ -82,38 +84,43 @@ def test_overrides_accumulate_and_name_themselves():
 
 
 def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
+    """A real SIGINT to ``pacman-train``: it stops after the iteration, saves, and prints a command
+    that, pasted as printed (no --config, no --set), continues the same run: its 8 worlds, its
+    settings, up to its max_iterations."""
     run = tmp_path / "run"
-    sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=1000", "train.save_interval=1000",
+    sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=6", "train.save_interval=1000",
             "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp.hidden_dims=[32]"]
     proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", *sets],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=QUIET_ENV)
     seen = []
     for line in proc.stdout:  # wait until an iteration has finished, then interrupt
         seen.append(line)
-        if line.startswith("iteration 1/1000"):
+        if line.startswith("iteration 1/6"):
             proc.send_signal(signal.SIGINT)
             break
     rest, _ = proc.communicate(timeout=300)
     out = "".join(seen) + rest
     assert proc.returncode == 0, out[-2000:]
-    match = re.search(r"stopped after iteration (\d+); resume with: (pacman-train .*)", out)
+    assert "stopping after this iteration" in out, out[-2000:]
+    match = re.search(r"stopped after iteration (\d+); resume with: (.*)", out)
     assert match and "Traceback" not in out, out[-2000:]
     stopped = int(match.group(1))
-    assert (run / "latest.pt").is_file() and (run / "resume.pt").is_file()
+    assert stopped < 6 and match.group(2) == f"pacman-train --resume {run / 'latest.pt'}"
+    assert (run / "latest.pt").is_file() and (run / "resume.pt").is_file() and (run / "config.yaml").is_file()
     saved = torch.load(run / "latest.pt", weights_only=False)
     assert saved["iter"] + 1 == stopped and saved["counters"]["env_steps"] == stopped * 64
     assert (run / f"model_{stopped}.pt").is_file()
     # the run directory is now taken; the printed command continues it
     again = subprocess.run([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run)],
                            capture_output=True, text=True, env=QUIET_ENV)
-    assert again.returncode == 2 and "already holds a run: pass --resume" in again.stderr
-    resume = match.group(2).split()[1:]
-    done = subprocess.run([*TRAIN, *resume, "--set", *sets, f"train.max_iterations={stopped + 2}"],
-                          capture_output=True, text=True, env=QUIET_ENV, timeout=300)
+    assert again.returncode == 2 and f"already holds a run: pass --resume {run / 'latest.pt'}" in again.stderr
+    pasted = shlex.split(match.group(2))
+    done = subprocess.run([*TRAIN, *pasted[1:]], capture_output=True, text=True, env=QUIET_ENV, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert f"resumed {run / 'latest.pt'}: {stopped} iterations done, {stopped * 64:,} env steps so far" in done.stdout
+    assert ", 8 worlds, run directory" in done.stdout and "changed against" not in done.stdout
     final = torch.load(run / "latest.pt", weights_only=False)
-    assert final["iter"] + 1 == stopped + 2 and final["counters"]["env_steps"] == (stopped + 2) * 64
+    assert final["iter"] + 1 == 6 and final["counters"]["env_steps"] == 6 * 64
 
 
 def _cli(*args):
@@ -127,7 +134,8 @@ def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("exported")
     train("link_cbf_state.yaml", [*TINY, "device=cpu", "env.num_envs=2"], run_dir=str(out / "state"))
     train("link_cbf_fixedcam.yaml", [*TINY, "device=cpu", "env.num_envs=2"], run_dir=str(out / "camera"))
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)  # module-scoped: pytest's retention policy keeps it otherwise
 
 
 def _one_line_error(proc, *words):
@@ -164,7 +172,7 @@ def test_resume_errors_name_their_source(exported, tmp_path):
     state = exported / "state"
     _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "a"), "--resume",
                          str(state / "export" / "policy.pt"), *base),
-                    "is not a training checkpoint (an exported policy?)")
+                    "is an exported policy (TorchScript), not a training checkpoint")
     _one_line_error(_cli("train", "--config", "none_state.yaml", "--run-dir", str(tmp_path / "b"), "--resume",
                          str(state / "latest.pt"), *base),
                     "was trained with barrier 'link_cbf', this config has 'none'")

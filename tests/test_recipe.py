@@ -315,11 +315,13 @@ CELLS = ["none_state", "link_cbf_state", "joint_cbf_state", "none_fixedcam", "li
 
 
 @pytest.mark.parametrize("cell", CELLS)
-def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys):
-    """A CPU smoke run of each grid cell (16 worlds, 2 iterations): the console and ``curve.csv``
-    carry the learning-curve fields; the std floor and the random episode start are in force."""
+def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys, monkeypatch):
+    """A CPU smoke run of each grid cell (16 worlds, 2 iterations): the console (of a wide terminal:
+    nothing left out) and ``curve.csv`` carry the learning-curve fields; the std floor and the
+    random episode start are in force."""
     from pacman_rl.rl.train import CURVE_FIELDS, train
 
+    monkeypatch.setenv("COLUMNS", "250")
     train(f"{cell}.yaml", [*TINY, "env.num_envs=16", "train.ppo.num_steps_per_env=24", "train.max_iterations=2",
                            "env.throws.interval=[0.2,0.3]"], run_dir=str(tmp_path))
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iteration ")]

@@ -31,7 +31,8 @@ def _amp():
 def state_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("state_run")
     train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=2"], run_dir=str(out))
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)  # module-scoped: pytest's retention policy keeps it otherwise
 
 
 def test_run_writes_checkpoints_and_exports(state_run):

@@ -24,15 +24,31 @@ class _Parser(argparse.ArgumentParser):
         _fail(f"{message} ({self.prog} --help lists the flags)")
 
 
-def _run(fn, args) -> None:
-    from pacman_rl.sim.scene import AssetError
-
-    _quiet(getattr(args, "verbose", False))
-    _set_threads()
+def _run(fn, args, precheck=None, interrupted: str = "interrupted (Ctrl-C)") -> None:
+    """``precheck(args)`` first (checks that need no torch: a bad config fails in a second), then
+    ``fn(args)``; expected failures are one line with exit code 2, a Ctrl-C outside training one
+    line (``interrupted``) with exit code 130."""
     try:
-        fn(args)
-    except (ConfigError, AssetError, FileNotFoundError, FileExistsError, NotImplementedError, ValueError) as err:
-        _fail(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
+        if precheck is not None:
+            precheck(args)
+        from pacman_rl.sim.scene import AssetError
+
+        _quiet(getattr(args, "verbose", False))
+        _set_threads()
+        try:
+            fn(args)
+        except (AssetError, NotImplementedError) as err:
+            _fail(_first_line(err))
+    except (ConfigError, FileNotFoundError, FileExistsError, ValueError) as err:
+        _fail(_first_line(err))
+    except KeyboardInterrupt:
+        sys.stdout.flush()
+        print(interrupted, file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
+
+
+def _first_line(err: BaseException) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -109,13 +125,27 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be ≥ 0, got {value}")
+    return value
+
+
 def train_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO + AMP.")
-    ap.add_argument("--config", required=True, help="YAML path, or a bare name in the project's configs/")
+    ap = _Parser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO or SAC (each with the "
+                 "AMP motion prior), or distil a state teacher into a camera student by DAgger; or continue a run.")
+    ap.add_argument("--config", default=None, help="YAML path, or a bare name in the project's configs/ (a new run; "
+                    "with --resume it replaces the run's own config, and the changes are named)")
     ap.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                     help="override config fields (repeatable; later items win)")
-    ap.add_argument("--run-dir", default=None, help="where checkpoints, logs and exports go")
-    ap.add_argument("--resume", default=None, help="checkpoint to resume from (latest.pt, model_<it>.pt or resume.pt)")
+    ap.add_argument("--run-dir", default=None, help="where checkpoints, logs and exports go (default: a new folder "
+                    "under runs/, or the resumed checkpoint's run directory)")
+    ap.add_argument("--resume", default=None, help="continue from a checkpoint (RUN/latest.pt, model_<n>.pt or "
+                    "resume.pt, or a run directory) with the run's own config (RUN/config.yaml)")
     ap.add_argument("--force", action="store_true", help="overwrite an existing run directory")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages and model summaries")
     return ap
@@ -129,7 +159,13 @@ def train_main(argv=None) -> None:
                     verbose=args.verbose)
         print(f"run directory: {out}", flush=True)
 
-    _run(run, train_parser().parse_args(argv))
+    def precheck(args) -> None:
+        from pacman_rl.rl.run_record import check_quickly
+
+        check_quickly(args.config, args.set, args.resume)
+
+    _run(run, train_parser().parse_args(argv), precheck,
+         "interrupted (Ctrl-C) before training began: nothing was written")
     _exit_if_cuda()
 
 
@@ -156,15 +192,16 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--throws", type=_positive_int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
-    ap.add_argument("--num-envs", type=int, default=None)
+    ap.add_argument("--num-envs", type=_positive_int, default=None, help="worlds at once (default: one per throw)")
     ap.add_argument("--out", default=None, help="write throws.json and result.json here")
     ap.add_argument("--perception", default=None, choices=["state", "fixed_camera", "gimbal"],
                     help="observation to feed (default: the policy.json's, or state)")
     ap.add_argument("--walk-policy", default=None, help="deployment regime: export of configs/walk.yaml")
     ap.add_argument("--rounds", type=_positive_int, default=12, help="deployment regime: throws per world")
     ap.add_argument("--record", default=None, metavar="OUT.rrd", help="rerun recording of the first throws")
-    ap.add_argument("--record-throws", type=int, default=4, help="how many throws --record keeps")
-    ap.add_argument("--jobs", type=int, default=1, help="--grid: entries evaluated at once (worker processes)")
+    ap.add_argument("--record-throws", type=_positive_int, default=4, help="how many throws --record keeps")
+    ap.add_argument("--jobs", type=_positive_int, default=1,
+                    help="--grid: entries evaluated at once (worker processes)")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
     ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
@@ -174,7 +211,9 @@ def eval_main(argv=None) -> None:
 
     def run(args) -> None:
         from pacman_rl.eval.benchmark import evaluate, run_grid
+        from pacman_rl.sim.batched import resolve_device
 
+        resolve_device(args.device, fix="--device cpu, or --device auto")
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
@@ -192,7 +231,7 @@ def eval_main(argv=None) -> None:
                           args.rounds, args.record, args.record_throws, args.ball_source)
         print(result.summary())
 
-    _run(run, ap.parse_args(argv))
+    _run(run, ap.parse_args(argv), interrupted="interrupted (Ctrl-C): no result written")
 
 
 def play_main(argv=None) -> None:
@@ -201,8 +240,9 @@ def play_main(argv=None) -> None:
     ap.add_argument("--walk-policy", default=None)
     ap.add_argument("--backend", default="mujoco", choices=["mujoco", "unitree"])
     ap.add_argument("--seconds", type=_positive_float, default=10.0, help="how long to run the loop, s")
-    ap.add_argument("--throws", type=int, default=3, help="simulated robot: seeded throws, one every --every s")
-    ap.add_argument("--every", type=float, default=3.0)
+    ap.add_argument("--throws", type=_non_negative_int, default=3,
+                    help="simulated robot: seeded throws, one every --every s")
+    ap.add_argument("--every", type=_positive_float, default=3.0, help="seconds between throws")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-realtime", action="store_true", help="run as fast as possible (timing still measured)")
     ap.add_argument("--dry-run", action="store_true",
@@ -250,6 +290,6 @@ def play_main(argv=None) -> None:
                           ball_source=args.ball_source, barrier_filter=args.barrier_filter)
         times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
-        print(stats.summary())
+        print(stats.summary(), flush=True)
 
     _run(run, ap.parse_args(argv))

@@ -11,6 +11,7 @@ import the simulator or torch.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import types
 import typing
@@ -608,6 +609,11 @@ class TrainCfg:
     stops at the same iteration); 0 = no limit, ``max_iterations`` alone decides."""
     save_interval: int = 100
     """Write a checkpoint (and its export, and the compact ``resume.pt``) every this many iterations."""
+    keep_checkpoints: int = 2
+    """``model_<n>.pt`` checkpoints (with their ``export/model_<n>/``) a run directory keeps: the
+    newest this many, older ones deleted as new ones are written; ``latest.pt`` (a link to the
+    newest), ``resume.pt`` and ``export/`` stay too. 0 keeps every one (a PPO camera cell's full
+    checkpoint is 31 MB: every 100 iterations of a 20 000-iteration run would be 6 GB)."""
     actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
     activation: str = "elu"
@@ -869,6 +875,32 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("train.sac.num_steps_per_env", t.sac.num_steps_per_env >= 1, at_least_1),
         ("train.distill.num_steps_per_env", t.distill.num_steps_per_env >= 1, at_least_1),
         ("train.save_interval", t.save_interval >= 1, at_least_1),
+        ("train.keep_checkpoints", t.keep_checkpoints >= 0, "must be ≥ 0 (0: keep every one)"),
+        ("train.ppo.learning_rate", t.ppo.learning_rate > 0, positive),
+        ("train.ppo.num_learning_epochs", t.ppo.num_learning_epochs >= 1, at_least_1),
+        ("train.ppo.num_mini_batches", t.ppo.num_mini_batches >= 1, at_least_1),
+        ("train.ppo.clip_param", t.ppo.clip_param > 0, positive),
+        ("train.ppo.gamma", 0 < t.ppo.gamma <= 1, "must be in (0, 1]"),
+        ("train.ppo.lam", 0 <= t.ppo.lam <= 1, unit),
+        ("train.ppo.entropy_coef", t.ppo.entropy_coef >= 0, "must be ≥ 0"),
+        ("train.ppo.desired_kl", t.ppo.desired_kl > 0, positive),
+        ("train.ppo.max_grad_norm", t.ppo.max_grad_norm > 0, positive),
+        ("train.ppo.init_noise_std", t.ppo.init_noise_std > 0, positive),
+        ("train.sac.actor_learning_rate", t.sac.actor_learning_rate > 0, positive),
+        ("train.sac.critic_learning_rate", t.sac.critic_learning_rate > 0, positive),
+        ("train.sac.alpha_learning_rate", t.sac.alpha_learning_rate > 0, positive),
+        ("train.sac.max_grad_norm", t.sac.max_grad_norm >= 0, "must be ≥ 0 (0: no clip)"),
+        ("train.sac.weight_decay", t.sac.weight_decay >= 0, "must be ≥ 0"),
+        ("train.sac.init_alpha", t.sac.init_alpha > 0, positive),
+        ("train.sac.actor_update_interval", t.sac.actor_update_interval >= 1, at_least_1),
+        ("train.sac.num_warmup_transitions", t.sac.num_warmup_transitions >= 0, "must be ≥ 0"),
+        ("train.amp.learning_rate", t.amp.learning_rate > 0, positive),
+        ("train.amp.grad_penalty", t.amp.grad_penalty >= 0, "must be ≥ 0"),
+        ("train.amp.replay_size", t.amp.replay_size >= 1, at_least_1),
+        ("train.amp.max_grad_norm", t.amp.max_grad_norm > 0, positive),
+        ("train.distill.learning_rate", t.distill.learning_rate > 0, positive),
+        ("train.distill.epochs", t.distill.epochs >= 1, at_least_1),
+        ("train.distill.max_grad_norm", t.distill.max_grad_norm > 0, positive),
         ("train.max_minutes", t.max_minutes >= 0, "must be ≥ 0 (0: no limit)"),
         ("train.amp.task_share", 0 <= t.amp.task_share <= 1, unit),
         ("train.amp.pairs_per_step", t.amp.pairs_per_step > 0, positive),
@@ -891,6 +923,10 @@ def _check_ranges(cfg: Config, source_of) -> None:
             section, _, name = key.rpartition(".")
             value = getattr(_section(cfg, section), name)
             raise ConfigError(f"{source_of(key)}: {key} = {_shown(value)} {rule}")
+    if t.distill.teacher and t.algorithm != "ppo":
+        raise ConfigError(f"{source_of('train.algorithm')}: train.algorithm = {t.algorithm} does not apply with "
+                          f"train.distill.teacher = {t.distill.teacher} (a teacher makes the run DAgger): drop one "
+                          "of the two")
     for name, section in (("env.throws", env.throws), ("env.camera", env.camera),
                           ("env.randomization", env.randomization), ("env.walk", env.walk)):
         for f in dataclasses.fields(section):
@@ -920,6 +956,12 @@ def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str
         path = resolve_config_path(name)
         data = _read_yaml(path)
         source = str(path)
+    return config_with_overrides(data, overrides, source)
+
+
+def config_with_overrides(data: dict, overrides: list[str] | tuple[str, ...] = (), source: str = "config") -> Config:
+    """``load_config`` of a nested mapping (e.g. the config saved in a checkpoint) named ``source``."""
+    data = copy.deepcopy(data)
     overridden = {}
     for item in overrides:
         keys, value = _parse_override(item)
@@ -929,6 +971,8 @@ def load_config(name: str | Path | None = None, overrides: list[str] | tuple[str
             if not isinstance(nxt, dict):
                 raise ConfigError(f"--set {item!r}: '{k}' is not a section")
             node = nxt
+        if isinstance(node.get(keys[-1]), dict) and isinstance(value, (dict, bool)):  # a section: add up
+            value = _merge(node[keys[-1]], _enabled_shorthand(value))
         node[keys[-1]] = value
         overridden[".".join(keys)] = f"--set {item}"
     return config_from_dict(data, source, overridden)

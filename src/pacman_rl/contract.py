@@ -193,6 +193,10 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
     meta_path = path.with_name("policy.json")
     if not path.is_file():
         raise FileNotFoundError(f"policy not found: {path}")
+    if not meta_path.is_file() and _training_checkpoint(path):
+        export = path.parent / "export"
+        raise ValueError(f"{path} is a training checkpoint, not an exported policy: pass its run's export folder"
+                         + (f" ({export})" if (export / "policy.json").is_file() else " (RUN/export)"))
     if not meta_path.is_file():
         raise FileNotFoundError(f"policy metadata not found: {meta_path} (exported beside policy.pt)")
     try:
@@ -207,6 +211,18 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ValueError(f"cannot load policy {path} (truncated or not a TorchScript export?): {first}") from None
     return module, meta
+
+
+def _training_checkpoint(path: Path) -> bool:
+    """A ``torch.save`` archive (a checkpoint or ``resume.pt``) rather than a TorchScript export."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+    except (zipfile.BadZipFile, OSError):
+        return False
+    return any(n.endswith("/data.pkl") for n in names) and not any("/code/" in n for n in names)
 
 
 def policy_input_size(module) -> int | None:

@@ -63,11 +63,14 @@ class LoopStats:
     """Walk ↔ dodge mode changes."""
     filter_acting: int | None = None
     """With the +filter: steps on which its projection changed the target (None: no filter)."""
+    interrupted: bool = False
+    """The run was stopped by Ctrl-C (after the shutdown ramp)."""
 
     def summary(self) -> str:
         lat = 1e3 * np.array(self.latencies or [0.0])
-        line = (f"{len(self.latencies)} steps, latency mean {lat.mean():.2f} ms, worst {lat.max():.2f} ms, "
-                f"deadline misses {self.misses}, mode switches {self.switches}")
+        line = ("interrupted (Ctrl-C): " if self.interrupted else "") + (
+            f"{len(self.latencies)} steps, latency mean {lat.mean():.2f} ms, worst {lat.max():.2f} ms, "
+            f"deadline misses {self.misses}, mode switches {self.switches}")
         line += f", filter acting on {self.filter_acting} steps" if self.filter_acting is not None else ""
         return line + (f", throws {self.throws}, hits {self.hits}, falls {self.falls}" if self.throws else "")
 
@@ -253,7 +256,8 @@ class DeployLoop:
 
     def run(self, seconds: float, throws=None, throw_times=()) -> LoopStats:
         """Run for ``seconds`` of control; throw k of ``throws`` at ``throw_times[k]`` (backend time;
-        simulated backends only)."""
+        simulated backends only). A Ctrl-C ends it early: the targets ramp to the default pose and
+        the stats so far come back (``interrupted``)."""
         pending = list(enumerate(throw_times))
         steps = int(round(seconds / self.dt))
         try:
@@ -265,6 +269,8 @@ class DeployLoop:
                     self.stats.throws += 1
                     self._throw_hit = False
                 self.step()
+        except KeyboardInterrupt:
+            self.stats.interrupted = True
         finally:
             self.shutdown()
         return self.stats

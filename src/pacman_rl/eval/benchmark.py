@@ -291,6 +291,8 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
              num_envs: int | None = None, out: str | None = None, perception: str | None = None,
              barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12,
              record: str | None = None, record_throws: int = 4, ball_source: str = "truth") -> Result:
+    if num_envs is not None and num_envs < 1:
+        raise ValueError(f"--num-envs must be ≥ 1, got {num_envs}")
     policy = PolicyAdapter(policy_spec, perception, barrier_filter, ball_source)
     throws = seeded_throws(throws_n, seed)
     if regime == "deployment":
@@ -452,7 +454,10 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
     lines = [f"Success % over {throws_n} seeded throws (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ)."
              + source, "", "| regime | perception | " + " | ".join(BARRIER_COLUMNS) + " |",
              "|---|---|" + "---|" * len(BARRIER_COLUMNS)]
+    asked = {r["regime"] for r in rows}
     for (regime, perception), paper in PAPER.items():
+        if regime not in asked:  # only the regimes evaluated
+            continue
         cells = []
         for column, ref in zip(BARRIER_COLUMNS, paper):
             r = by.get((regime, perception, column))
@@ -484,14 +489,16 @@ def plot_success_vs_observability(rows: list[dict], path: Path) -> None:
     order = ("state", "gimbal", "fixed_camera")
     regime = "deployment" if any(r["regime"] == "deployment" for r in rows) else "reset"
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
+    by = {(r["perception"], r["barrier"]): r for r in rows if r["regime"] == regime}
     for k, column in enumerate(BARRIER_COLUMNS):
-        pts = [(i, r) for i, p in enumerate(order) for r in rows
-               if r["regime"] == regime and r["perception"] == p and r["barrier"] == column]
-        if not pts:
+        cells = [by.get((p, column)) for p in order]
+        if not any(cells):
             continue
-        xs = [i + 0.04 * (k - 1.5) for i, _ in pts]  # side by side, so equal values stay visible
-        ys = [r["success_pct"] for _, r in pts]
-        err = [[r["success_pct"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_pct"] for _, r in pts]]
+        xs = [i + 0.04 * (k - 1.5) for i in range(len(order))]  # side by side, so equal values stay visible
+        # NaN where a cell has no policy: the line breaks there instead of running through it
+        ys = [r["success_pct"] if r else float("nan") for r in cells]
+        err = [[r["success_pct"] - r["ci_low"] if r else float("nan") for r in cells],
+               [r["ci_high"] - r["success_pct"] if r else float("nan") for r in cells]]
         ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=column)
     ax.set_xticks(range(len(order)), ["state oracle", "gimbal", "fixed camera"])
     ax.set_ylabel(f"{regime} success %")

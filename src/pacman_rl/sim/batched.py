@@ -169,8 +169,13 @@ def init_warp() -> None:
         os.close(devnull)
 
 
-def resolve_device(device: str) -> str:
-    """``auto`` → ``cuda`` when a CUDA device is usable by both torch and warp, else ``cpu``."""
+class NoCudaError(ValueError):
+    """``cuda`` was asked for on a machine where torch or warp sees no CUDA device."""
+
+
+def resolve_device(device: str, fix: str = "--set device=cpu, or device=auto") -> str:
+    """``auto`` → ``cuda`` when a CUDA device is usable by both torch and warp, else ``cpu``;
+    ``fix``: how the caller's user asks for the CPU (named by the error for ``cuda`` without one)."""
     if device not in ("auto", "cuda", "cpu"):
         raise ValueError(f"device: expected auto|cuda|cpu, got {device!r}")
     init_warp()
@@ -178,9 +183,18 @@ def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if cuda_ok else "cpu"
     if device == "cuda" and not cuda_ok:
-        raise RuntimeError("device=cuda asked for, but no CUDA device is visible to torch and warp "
-                           "(use --set device=cpu)")
+        seen = "torch" if not torch.cuda.is_available() else "warp"
+        raise NoCudaError(f"device cuda asked for, but {seen} sees no CUDA device on this machine: use {fix}")
     return device
+
+
+OVERFLOWS = {
+    "NEFC": ("more constraint rows than sim.njmax = {njmax} allocates", "sim.njmax={twice_njmax}"),
+    "BROADPHASE": ("more contact candidates than sim.nconmax = {nconmax} allocates", "sim.nconmax={twice_nconmax}"),
+    "NARROWPHASE": ("more contacts than sim.nconmax = {nconmax} allocates", "sim.nconmax={twice_nconmax}"),
+}
+"""The physics overflows ``BatchedSim.overflow_report`` names (mjwarp's own per-kernel prints of
+them are off: they name mjwarp's fields, not this project's flags): what ran out, the flag."""
 
 
 class BatchedSim:
@@ -231,7 +245,15 @@ class BatchedSim:
             self.model = mjw.put_model(model, batch_sizes=batch)
             # SPEC §1 fixes 10 solver and 20 line-search iterations: reaching them is not an overflow.
             self.model.opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS | mjw.OverflowType.ITERATIONS)
+            for kind in OVERFLOWS:  # reported once per kind by overflow_report, naming the flag
+                self.model.opt.warn_overflow &= ~int(getattr(mjw.OverflowType, kind))
+            if mjd.nefc > njmax or mjd.ncon > nconmax:
+                raise ValueError(f"sim.njmax = {njmax} / sim.nconmax = {nconmax} are below the {mjd.nefc} constraint "
+                                 f"rows / {mjd.ncon} contacts of the initial stand: raise them (e.g. --set "
+                                 f"sim.njmax={max(2 * mjd.nefc, njmax)} sim.nconmax={max(2 * mjd.ncon, nconmax)})")
             self.data = mjw.put_data(model, mjd, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
+            self._limits = {"njmax": njmax, "twice_njmax": 2 * njmax, "nconmax": nconmax,
+                            "twice_nconmax": 2 * nconmax}
             kind = np.full(model.ngeom, GEOM_OTHER, dtype=np.int32)
             kind[self.index.robot_geoms] = GEOM_ROBOT
             kind[self.index.foot_geoms[0]] = GEOM_LEFT_FOOT
@@ -286,6 +308,22 @@ class BatchedSim:
         self._default_qpos = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.torch_device)
         self._graphs: dict[str, object] = {}
         self._recorded_by_torch = False
+
+    def overflow_report(self) -> dict[str, str]:
+        """The physics overflows since the last call (reads and clears the worlds' flags: one host
+        sync, for the end of an iteration, never inside ``step``): kind → one line naming what ran
+        out, in how many worlds, and the flag that raises it."""
+        flags = wp.to_torch(self.data.overflow)
+        seen = flags.clone().cpu()
+        flags.zero_()
+        out = {}
+        for kind, (what, flag) in OVERFLOWS.items():
+            bit = int(getattr(mjw.OverflowType, kind))
+            worlds = int(((seen & bit) != 0).sum())
+            if worlds:
+                out[kind] = (f"{worlds} of {self.num_worlds} worlds needed {what.format(**self._limits)} (the "
+                             f"excess was left out of the solve): raise it, e.g. --set {flag.format(**self._limits)}")
+        return out
 
     # ------------------------------------------------------------------ stepping
 

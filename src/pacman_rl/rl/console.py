@@ -1,0 +1,207 @@
+"""What training shows a user while it runs: learning curves, the console line, progress, the ETA.
+
+Owns the per-iteration learning-curve values (``CURVE_RATES``) and their ``curve.csv`` rows, the
+console line of an iteration (fitted to the terminal's width by dropping its least important
+parts first), the background progress lines inside a long phase (building the environment, a
+long collection or update), and the ETA: per phase of the learner (SAC's warm-up, then learning),
+from the median of that phase's recent iterations. It prints and appends to files; it decides
+nothing about training.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import math
+import shutil
+import statistics
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import torch
+
+from pacman_rl.envs.dodge import CURVE_COUNTS
+
+# ---------------------------------------------------------------------------- learning curves
+
+CURVE_RATES = {
+    "dodge/success_rate": ("curve/survived", "curve/resolved"),
+    "dodge/throw_hit_rate": ("curve/hits", "curve/resolved"),
+    "dodge/throw_fall_rate": ("curve/falls", "curve/resolved"),
+    "barrier/clearance_during_throws": ("curve/clearance_sum", "curve/throw_steps"),
+    "barrier/link_cbf_during_throws": ("curve/barrier_sum", "curve/throw_steps"),
+}
+"""Per-iteration learning-curve values: ratio of two per-step sums the env logs (``CURVE_COUNTS``)
+over the iteration. Over the throws resolved in the iteration (hit, fall, or survived the trial
+window): the dodge success, hit and fall rates; over the steps with a live ball: the mean minimum
+link clearance (m) and the mean Link-CBF value."""
+CURVE_FIELDS = ("iteration", "env_steps", "train_seconds", "wall_seconds", "throws_resolved",
+                *(k.split("/")[1] for k in CURVE_RATES), "mean_reward", "mean_episode_length", "style_share",
+                "behavior_loss", "collect_seconds", "learn_seconds")
+"""Columns of ``curve.csv`` (one row per iteration, appended across resumes; ``iteration`` is
+the count of completed iterations; ``behavior_loss``: DAgger's imitation loss, else empty)."""
+
+
+def learning_curve_values(ep_extras: list[dict]) -> dict[str, float]:
+    """Turn the env's per-step ``curve/*`` sums of one iteration into ``CURVE_RATES`` (NaN where the
+    iteration resolved no throw) and ``dodge/throws_resolved``; removes the raw sums from
+    ``ep_extras`` so they are not logged as per-step means."""
+    if not ep_extras or CURVE_COUNTS[0] not in ep_extras[0]:
+        return {}
+    stacked = torch.stack([torch.stack([torch.as_tensor(e.pop(k), dtype=torch.float32) for k in CURVE_COUNTS])
+                           for e in ep_extras])
+    total = dict(zip(CURVE_COUNTS, stacked.sum(0).cpu().tolist()))
+    out = {"dodge/throws_resolved": total["curve/resolved"]}
+    for key, (num, den) in CURVE_RATES.items():
+        out[key] = total[num] / total[den] if total[den] > 0 else math.nan
+    return out
+
+
+def append_curve_row(path: Path, row: dict) -> None:
+    """Append ``row`` to ``curve.csv``; a file with older columns is first rewritten with these
+    (its rows keep their values, new columns empty)."""
+    if path.is_file():
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != CURVE_FIELDS:
+                rows = list(reader)
+                with open(path.with_name(path.name + ".tmp"), "w", newline="") as g:
+                    writer = csv.DictWriter(g, fieldnames=CURVE_FIELDS, extrasaction="ignore")
+                    writer.writeheader()
+                    writer.writerows(rows)
+                path.with_name(path.name + ".tmp").replace(path)
+    new = not path.is_file()
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+# ---------------------------------------------------------------------------- small formats
+
+
+def quiet_stdout(verbose: bool):
+    """A context that swallows library prints on stdout unless ``verbose``."""
+    return contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+
+
+def duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rest = divmod(seconds, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60}:{rest % 60:02d}"
+
+
+def pct(x: float) -> str:
+    return "–" if math.isnan(x) else f"{100 * x:.0f}%"
+
+
+def terminal_width() -> int:
+    """Columns of the terminal (``COLUMNS`` where set); 80 when the output is not a terminal."""
+    return shutil.get_terminal_size((80, 24)).columns
+
+
+def fit_line(parts: list[list[tuple[float, str]]], width: int) -> str:
+    """Join parts with two spaces within ``width`` columns. A part is its forms from the fullest to
+    the shortest ("" drops it), each with the priority of giving it up for the next; while the line
+    is too wide, the part whose current form has the lowest priority takes its next form."""
+    chosen = [0] * len(parts)
+
+    def line() -> str:
+        return "  ".join(part[i][1] for part, i in zip(parts, chosen) if part[i][1])
+
+    while len(line()) > width:
+        shrinkable = [k for k, part in enumerate(parts) if chosen[k] < len(part) - 1]
+        if not shrinkable:
+            break
+        k = min(shrinkable, key=lambda k: (parts[k][chosen[k]][0], -k))
+        chosen[k] += 1
+    return line()
+
+
+# ---------------------------------------------------------------------------- ETA
+
+
+class IterationClock:
+    """Recent iteration times per phase (``warm-up``, ``learning``, …) and the ETA they give: the
+    median of the last ``window`` iterations of each phase (not the last one alone, which a
+    checkpoint or a slow first update skews)."""
+
+    def __init__(self, window: int = 10):
+        self.times: dict[str, deque] = {}
+        self.window = window
+
+    def add(self, phase: str, seconds: float) -> None:
+        self.times.setdefault(phase, deque(maxlen=self.window)).append(seconds)
+
+    def typical(self, phase: str) -> float | None:
+        """Median seconds of the phase's recent iterations (None: none yet)."""
+        times = self.times.get(phase)
+        return statistics.median(times) if times else None
+
+    def eta(self, left: dict[str, int]) -> float | None:
+        """Seconds for ``left`` iterations per phase; None where a phase with iterations left has
+        no timing yet."""
+        total = 0.0
+        for phase, n in left.items():
+            if n <= 0:
+                continue
+            t = self.typical(phase)
+            if t is None:
+                return None
+            total += n * t
+        return total
+
+
+# ---------------------------------------------------------------------------- progress lines
+
+
+class Progress:
+    """A background line every ``every_s`` seconds while one phase (building the environment, a
+    collection, an update) lasts longer than that; the caller only names the phase (``set``),
+    with an optional note for its first line."""
+
+    def __init__(self, every_s: float, clock=time.monotonic):
+        self.every_s = every_s
+        self.clock = clock
+        self.phase: str | None = None
+        self.note = ""
+        self.noted = False
+        self.since = self.shown = clock()
+        self._out = sys.stdout  # where the lines go, also while a library's prints are swallowed
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def set(self, phase: str | None, note: str = "") -> None:
+        self.phase, self.since, self.note, self.noted = phase, self.clock(), note, False
+
+    def elapsed(self) -> float:
+        return self.clock() - self.since
+
+    def poll(self) -> str | None:
+        """The line due now, if any."""
+        now, phase = self.clock(), self.phase
+        if phase is None or now - self.since < self.every_s or now - self.shown < self.every_s:
+            return None
+        self.shown = now
+        note = f" ({self.note})" if self.note and not self.noted else ""
+        self.noted = True
+        return f"  {phase}, {now - self.since:.0f} s so far{note}"
+
+    def _run(self) -> None:
+        while not self._stop.wait(min(1.0, self.every_s)):
+            line = self.poll()
+            if line:
+                print(line, file=self._out, flush=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
