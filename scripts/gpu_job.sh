@@ -43,7 +43,8 @@ while read -r name config rest; do
   done
 done < "$plan"
 
-pack() {  # per run: NAME.tgz (and with SNAPSHOTS=1 NAME_snapshots.tgz: every export/model_*), each
+pack() {  # per run: NAME.tgz (and with SNAPSHOTS=1 NAME_snapshots.tgz: every export/model_* the run keeps:
+  # the newest train.keep_checkpoints, 2 by default; put train.keep_checkpoints=0 on a plan line for all), each
   # written to a temporary name and renamed
   for n in "${names[@]}"; do
     local d=$runs/$n files=()

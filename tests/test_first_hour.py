@@ -3,6 +3,7 @@ interruption that keeps the work, one-line errors, quiet start-up, pinned instal
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shlex
@@ -17,6 +18,7 @@ import torch
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import ConfigError, load_config
+from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.rl.train import CPU_WORLDS, train
 
 TINY = ["train.ppo.num_steps_per_env=2", "train.max_iterations=1", "train.actor_hidden_dims=[16]",
@@ -64,6 +66,11 @@ def test_progress_lines_inside_long_phases(tmp_path, capsys, monkeypatch):
     progress.set(None)
     clock[0] += 60.0
     assert progress.poll() is None  # between phases: nothing
+    progress.set("building the environment", "a first run compiles Warp's kernels")
+    clock[0] += 11.0
+    assert progress.poll() == "  building the environment, 11 s so far (a first run compiles Warp's kernels)"
+    clock[0] += 10.0
+    assert progress.poll() == "  building the environment, 21 s so far"  # the note once
     capsys.readouterr()
     monkeypatch.setattr(Progress, "every_s", 0.0)
     evaluate("statue", throws_n=4, device="cpu")
@@ -325,3 +332,225 @@ def test_torch_threads_follow_the_free_cores_unless_the_user_sets_them(monkeypat
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     cli._set_threads()
     assert len(chosen) == 1  # the user's choice stands
+
+
+# ---------------------------------------------------------------------------- issue 28: what trips a new user
+
+SMALL = ["train.actor_hidden_dims=[16]", "train.critic_hidden_dims=[16]", "train.amp.hidden_dims=[16]"]
+
+
+def test_sac_on_a_cpu_is_cpu_sized_and_says_its_phases(tmp_path, capsys, monkeypatch):
+    """SAC where nothing sized it, on a CPU: it takes the CPU sizes and says so, announces its
+    warm-up and when updates begin, and its console lines fit 80 columns; GPU-sized settings a
+    user chose on a CPU draw a suggestion instead."""
+    from pacman_rl.rl.learners import cpu_sizing_hint
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    run = tmp_path / "run"
+    train("link_cbf_state.yaml", ["train.algorithm=sac", "env.num_envs=8", "train.sac.num_steps_per_env=2",
+                                  "train.sac.num_warmup_transitions=32", "train.max_iterations=3", *SMALL],
+          run_dir=str(run))
+    out = capsys.readouterr().out.splitlines()
+    assert ("SAC on the CPU: CPU-sized train.sac.batch_size=512 train.sac.updates_per_step=2 instead of the "
+            "GPU-sized defaults (set them to choose)") in out, out
+    assert ("SAC warm-up: random actions and no updates until the replay holds 32 transitions (iteration 1); the "
+            "ETA counts the learning iterations once one has run") in out, out
+    assert "SAC warm-up done: updates began in iteration 2 (4 gradient steps of 512 transitions per iteration)" in out
+    lines = [line for line in out if line.startswith("iteration ")]
+    assert lines[0].startswith("iteration 1/3  SAC warm-up  ") and "ETA – (the next iteration learns)" in lines[0]
+    assert re.search(r"ETA \d+:\d\d( \(max_iterations\))?$", lines[1]) and "warm-up" not in lines[1], lines
+    assert all(len(line) <= 80 for line in out if not line.startswith(("pacman-train", "saved", "SAC"))), out
+    saved = torch.load(run / "latest.pt", weights_only=False)["pacman_config"]["train"]["sac"]
+    assert (saved["batch_size"], saved["updates_per_step"]) == (512, 2)
+    assert "[chosen by pacman-train: env.num_envs" not in (run / "config.yaml").read_text()  # the user chose 8
+    assert "train.sac.batch_size=512 train.sac.updates_per_step=2]" in (run / "config.yaml").read_text()
+    hint = cpu_sizing_hint(load_config("link_cbf_state.yaml", ["train.algorithm=sac", "train.sac.batch_size=4096"]))
+    assert hint.endswith("CPU-sized: --set train.sac.batch_size=512 train.sac.updates_per_step=2"), hint
+
+
+def test_the_eta_is_phase_by_phase_from_recent_iterations_and_the_line_fits():
+    """Fast warm-up iterations do not make the learning ETA (48 min that became 153 h), one slow
+    iteration does not swing it, and a line too wide for the terminal loses its least important
+    parts first."""
+    from pacman_rl.rl.console import IterationClock, fit_line
+
+    clock = IterationClock()
+    for _ in range(5):
+        clock.add("warm-up", 0.15)
+    assert clock.eta({"warm-up": 2, "learning": 100}) is None  # learning's speed is not known yet
+    assert clock.eta({"warm-up": 2, "learning": 0}) == pytest.approx(0.3)
+    for t in (30.0, 27.0, 33.0, 31.0, 90.0):  # one slow iteration (a checkpoint, say)
+        clock.add("learning", t)
+    assert clock.eta({"warm-up": 0, "learning": 10}) == pytest.approx(310.0)  # the median, not 90 × 10
+    parts = [[(0, "iteration 12/20000")], [(0, "1,234 steps/s")], [(1, "collect 1.00 s  learn 2.00 s"), (0, "")],
+             [(4, "return 1.23"), (0, "")], [(3.5, "success 50% hit 50% fall 0% of 2 throws"),
+                                             (6, "success 50% hit 50% fall 0%"), (0, "")],
+             [(2, "style 0.50"), (0, "")], [(1.5, "ETA 1:00:00 (max_iterations)"), (0, "ETA 1:00:00")]]
+    assert fit_line(parts, 200) == "  ".join(part[0][1] for part in parts)  # wide enough: everything
+    assert fit_line(parts, 100) == ("iteration 12/20000  1,234 steps/s  return 1.23  success 50% hit 50% fall 0% of 2 "
+                                    "throws  ETA 1:00:00")
+    assert fit_line(parts, 80) == "iteration 12/20000  1,234 steps/s  success 50% hit 50% fall 0%  ETA 1:00:00"
+    assert fit_line(parts, 40) == "iteration 12/20000  1,234 steps/s  ETA 1:00:00"  # what always stays
+
+
+def test_a_stop_request_says_how_long_it_waits(capsys):
+    from pacman_rl.rl.train import StopRequest
+
+    stop = StopRequest(lambda: 3.2)
+    stop._handle(signal.SIGINT, None)
+    assert capsys.readouterr().out == "stopping after this iteration, about 3 s from now (Ctrl-C again abandons it)\n"
+    with pytest.raises(KeyboardInterrupt):
+        stop._handle(signal.SIGINT, None)
+
+
+def test_a_physics_overflow_names_the_flag(tmp_path, capfd):
+    """Too few constraint rows: one line naming ``--set sim.njmax=...``, instead of mjwarp's own
+    per-world print ("increase njmax") at every step."""
+    train("none_state.yaml", ["env.num_envs=2", "train.ppo.num_steps_per_env=2", "train.max_iterations=2",
+                              "train.amp=false", "sim.njmax=40", *SMALL], run_dir=str(tmp_path / "run"))
+    out = capfd.readouterr().out
+    lines = [line for line in out.splitlines() if line.startswith("physics")]
+    assert len(lines) == 1 and re.fullmatch(r"physics, iteration 1: [12] of 2 worlds needed more constraint rows than "
+                                            r"sim\.njmax = 40 allocates \(the excess was left out of the solve\): "
+                                            r"raise it, e\.g\. --set sim\.njmax=80", lines[0]), out
+    assert "please increase" not in out
+
+
+def test_ctrl_c_before_training_is_one_line_and_leaves_nothing(tmp_path):
+    """A real SIGINT while the environment builds (before the training loop): one line on stderr,
+    exit code 130, no traceback, no run directory."""
+    run = tmp_path / "run"
+    proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set",
+                             "env.num_envs=8"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=QUIET_ENV)
+    header = proc.stdout.readline()
+    assert header.startswith("pacman-train link_cbf_state.yaml: PPO on cpu"), header
+    proc.send_signal(signal.SIGINT)  # the header is printed just before the environment is built
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, out + err
+    assert err.strip().splitlines() == ["interrupted (Ctrl-C) before training began: nothing was written"], err
+    assert "Traceback" not in out + err and not run.exists()
+
+
+def test_ctrl_c_in_eval_and_play_is_one_line(exported, tmp_path, capsys, monkeypatch):
+    """pacman-eval: one line, exit code 130, no --out folder; pacman-play: the targets ramp down
+    and the summary line still comes, marked interrupted."""
+    from pacman_rl.cli import eval_main, play_main
+    from pacman_rl.deploy.loop import DeployLoop
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(DodgeEnv, "__init__", interrupted)
+    with pytest.raises(SystemExit) as exit_:
+        eval_main(["--policy", "statue", "--throws", "2", "--device", "cpu", "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 130
+    assert capsys.readouterr().err.splitlines() == ["interrupted (Ctrl-C): no result written"]
+    assert not (tmp_path / "out").exists()
+    step, calls = DeployLoop.step, [0]
+
+    def step_then_interrupt(self):
+        calls[0] += 1
+        if calls[0] == 5:
+            raise KeyboardInterrupt
+        return step(self)
+
+    monkeypatch.setattr(DeployLoop, "step", step_then_interrupt)
+    play_main(["--policy", str(exported / "state" / "export"), "--seconds", "5", "--no-realtime"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1].startswith("interrupted (Ctrl-C): 4 steps, latency mean"), out
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_without_cuda_names_each_commands_own_flag(tmp_path, capsys):
+    from pacman_rl.cli import eval_main, train_main
+
+    line = _cli_error(capsys, eval_main, "--policy", "statue", "--throws", "1", "--device", "cuda", "--out",
+                      str(tmp_path / "out"))
+    assert line == ("error: device cuda asked for, but torch sees no CUDA device on this machine: use --device cpu, "
+                    "or --device auto"), line
+    line = _cli_error(capsys, train_main, "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "run"),
+                      "--set", "device=cuda")
+    assert line.endswith("sees no CUDA device on this machine: use --set device=cpu, or device=auto"), line
+    assert not (tmp_path / "out").exists() and not (tmp_path / "run").exists()
+
+
+def test_eval_world_counts_must_be_positive(tmp_path, capsys):
+    from pacman_rl.cli import eval_main
+
+    for n in ("-1", "0"):
+        line = _cli_error(capsys, eval_main, "--policy", "statue", "--throws", "2", "--num-envs", n, "--out",
+                          str(tmp_path / "out"))
+        assert line == f"error: argument --num-envs: must be ≥ 1, got {n} (pacman-eval --help lists the flags)"
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_weaker_cases_are_one_line_errors_that_leave_nothing(exported, tmp_path, capsys):
+    """A bad learning rate (before torch is imported), an export folder or a truncated resume.pt
+    given to --resume, a resume.pt given to --policy, bad throw timings for pacman-play, SAC asked
+    for with a teacher, a state student for a state teacher."""
+    from pacman_rl.cli import eval_main, play_main, train_main
+
+    run = tmp_path / "run"
+    check = ("import sys\nfrom pacman_rl.cli import train_main\ntry:\n    train_main(sys.argv[1:])\n"
+             "except SystemExit as e:\n    print(e.code, 'torch' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", check, "--config", "link_cbf_state.yaml", "--run-dir", str(run),
+                           "--set", "train.ppo.learning_rate=-1"], capture_output=True, text=True, env=QUIET_ENV)
+    assert proc.stdout.strip() == "2 False", proc.stdout + proc.stderr  # checked before torch, the env, anything
+    assert proc.stderr.strip() == ("error: --set train.ppo.learning_rate=-1: train.ppo.learning_rate = -1.0 must be "
+                                   "> 0")
+    state = exported / "state"
+    line = _cli_error(capsys, train_main, "--resume", str(state / "export"), "--run-dir", str(run))
+    assert line == (f"error: {state / 'export'} is an exported policy (policy.pt + policy.json), not a training "
+                    f"checkpoint: resume {state / 'latest.pt'}"), line
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    data = (state / "resume.pt").read_bytes()
+    (cut / "resume.pt").write_bytes(data[: len(data) // 3])
+    line = _cli_error(capsys, train_main, "--resume", str(cut / "resume.pt"), "--run-dir", str(run))
+    assert line.startswith(f"error: cannot read checkpoint {cut / 'resume.pt'} ({len(data) // 3:,} bytes): truncated "
+                           "or not a checkpoint"), line
+    line = _cli_error(capsys, eval_main, "--policy", str(state / "resume.pt"), "--throws", "1", "--device", "cpu")
+    assert line == (f"error: {state / 'resume.pt'} is a training checkpoint, not an exported policy: pass its run's "
+                    f"export folder ({state / 'export'})"), line
+    for flag, value, rule in (("--throws", "-2", "must be ≥ 0, got -2"), ("--every", "0", "must be a finite number "
+                              "> 0, got 0"), ("--every", "-1", "must be a finite number > 0, got -1")):
+        line = _cli_error(capsys, play_main, "--policy", str(state / "export"), flag, value)
+        assert line == f"error: argument {flag}: {rule} (pacman-play --help lists the flags)", line
+    line = _cli_error(capsys, train_main, "--config", "link_cbf_fixedcam.yaml", "--run-dir", str(run), "--set",
+                      f"train.distill.teacher={state}", "train.algorithm=sac")
+    assert line.startswith("error: --set train.algorithm=sac: train.algorithm = sac does not apply with "
+                           "train.distill.teacher"), line
+    line = _cli_error(capsys, train_main, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set",
+                      f"train.distill.teacher={state}", "device=cpu", "env.num_envs=2")
+    assert line.startswith(f"error: train.distill.teacher {state}: the student is a state-oracle cell too"), line
+    assert not run.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["cut"]
+
+
+def test_help_names_every_learner():
+    from pacman_rl.__main__ import USAGE
+    from pacman_rl.cli import train_parser
+
+    text = " ".join(train_parser().format_help().split())
+    assert all(w in text for w in ("PPO", "SAC", "DAgger")), text
+    assert all(w in USAGE for w in ("PPO", "SAC", "DAgger"))
+
+
+def test_the_grid_shows_what_was_asked_and_breaks_lines_at_missing_cells(tmp_path, monkeypatch):
+    """Only the evaluated regimes are in the table; a barrier mode's line has a gap (NaN) at a
+    perception without a policy instead of a line drawn through it."""
+    import matplotlib.axes
+
+    from pacman_rl.eval.benchmark import plot_success_vs_observability, results_markdown
+
+    row = dict(regime="reset", barrier="link_cbf", successes=5, throws=10, falls=0, success_pct=50.0, ci_low=30.0,
+               ci_high=70.0, fall_pct=0.0)
+    rows = [dict(row, perception="state"), dict(row, perception="fixed_camera")]
+    table = results_markdown(rows, 10, 0)
+    assert "| reset | state |" in table and "| deployment |" not in table
+    drawn = []
+    errorbar = matplotlib.axes.Axes.errorbar
+    monkeypatch.setattr(matplotlib.axes.Axes, "errorbar",
+                        lambda self, x, y, **kw: drawn.append(list(y)) or errorbar(self, x, y, **kw))
+    plot_success_vs_observability(rows, tmp_path / "plot.png")
+    assert len(drawn) == 1 and drawn[0][0] == 50.0 and math.isnan(drawn[0][1]) and drawn[0][2] == 50.0

@@ -87,6 +87,25 @@ def test_regenerated_clip_is_bit_identical():
             assert np.array_equal(stored, value), f"{key} differs from the committed clip"
 
 
+def test_make_motions_leaves_an_unchanged_clip_as_it_is(tmp_path):
+    """``scripts/make_motions.py`` over a clip whose arrays it would make again: the file (bytes,
+    so git sees no change) and its preview stay as they were. The committed clips hold signed zeros
+    (−0.0) where a rerun on another machine makes +0.0: equal values, other bytes."""
+    import shutil
+
+    out = tmp_path / "motions"
+    (out / "previews").mkdir(parents=True)
+    shutil.copy(MOTION_DIR / f"{REGENERATED}.npz", out)
+    (out / "previews" / f"{REGENERATED}.png").write_bytes(b"the preview")
+    before = (out / f"{REGENERATED}.npz").read_bytes()
+    proc = subprocess.run([sys.executable, str(PROJECT_ROOT / "scripts" / "make_motions.py"), "--only", REGENERATED,
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "unchanged" in proc.stdout and "(1 unchanged on disk, left as they are)" in proc.stdout, proc.stdout
+    assert (out / f"{REGENERATED}.npz").read_bytes() == before
+    assert (out / "previews" / f"{REGENERATED}.png").read_bytes() == b"the preview"
+
+
 def test_forward_kinematics_reproduces_stored_bodies(clips):
     for name in ("stand_sway", "leap_left", "step_back"):
         clip = clips[name]

@@ -94,7 +94,8 @@ def test_bad_training_input(tmp_path):
 
 
 def test_two_processes_with_gloo(tmp_path):
-    """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes alone."""
+    """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes and
+    prints alone (the header and the iteration line once, not once per process)."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
            shutil.which("pacman-train"), "--config", "none_state.yaml", "--run-dir", str(tmp_path / "run"),
@@ -103,6 +104,8 @@ def test_two_processes_with_gloo(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "run" / "latest.pt").is_file()
     assert len(list((tmp_path / "run").glob("events.out.tfevents*"))) == 1  # only rank 0 logs
+    assert proc.stdout.count("pacman-train none_state.yaml: PPO on cpu") == 1, proc.stdout
+    assert proc.stdout.count("iteration 1/1  ") == 1, proc.stdout
 
 
 def test_walk_policy_trains_on_commands(tmp_path):

@@ -9,7 +9,8 @@ COMMANDS = {"train": train_main, "eval": eval_main, "play": play_main}
 
 USAGE = """usage: python -m pacman_rl {train|eval|play} [ARGS]
 
-  train   train a dodge (or walk) policy with PPO + AMP, or distil one (pacman-train)
+  train   train a dodge (or walk) policy with PPO or SAC (+ AMP), distil one by DAgger, or continue a
+          run (pacman-train)
   eval    the seeded dodge benchmark, one policy or the grid (pacman-eval)
   play    the 50 Hz deploy loop on a CPU MuJoCo robot or a G1 (pacman-play)
 

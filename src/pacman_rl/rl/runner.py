@@ -124,14 +124,13 @@ class PacmanRunner(OnPolicyRunner):
         if not left:
             return
         first, need = self.iterations_done + 1, self.alg.num_warmup_transitions
+        span = f"iteration {first}" if left == 1 else f"iterations {first}–{first + left - 1}"
         if getattr(self.alg, "_actor_loaded", False):
-            self.say(f"SAC: the replay is not saved with a checkpoint; it refills to {need:,} transitions in "
-                     f"iterations {first}–{first + left - 1} (the resumed actor acts, no updates), then learning "
-                     "goes on")
+            self.say(f"SAC: the replay is not saved with a checkpoint; it refills to {need:,} transitions in {span} "
+                     "(the resumed actor acts, no updates), then learning goes on")
         else:
             self.say(f"SAC warm-up: random actions and no updates until the replay holds {need:,} transitions "
-                     f"(iterations {first}–{first + left - 1}); the ETA counts the learning iterations once one "
-                     "has run")
+                     f"({span}); the ETA counts the learning iterations once one has run")
 
     def seconds_left_in_iteration(self) -> float | None:
         """About how long the running iteration still takes (its phase's recent median)."""
