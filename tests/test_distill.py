@@ -20,7 +20,10 @@ TINY = ["device=cpu", "env.num_envs=8", "train.distill.num_steps_per_env=8", "tr
 
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory):
-    """A (barely) trained link_cbf state cell, exported as a teacher."""
+    """A (barely) trained link_cbf state cell, exported as a teacher. Its network starts from
+    torch's global generator, whose seed differs from process to process: seeded here, so the
+    teacher (and the losses below) do not depend on the run."""
+    torch.manual_seed(0)
     out = tmp_path_factory.mktemp("teacher")
     train("link_cbf_state.yaml", [*TINY, "train.max_iterations=1"], run_dir=str(out))
     yield out
@@ -54,6 +57,7 @@ def test_dagger_mixes_the_teacher_out_and_the_student_learns_it(teacher, tmp_pat
     cfg = load_config("link_cbf_fixedcam.yaml", [*TINY, f"train.distill.teacher={teacher}",
                                                  "train.distill.mix_iterations=2", "train.distill.epochs=4"])
     env = DodgeEnv(cfg)
+    torch.manual_seed(0)  # the student's initial weights and the mixing draws
     runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
     alg = runner.alg
     obs = env.get_observations()
@@ -75,7 +79,9 @@ def test_dagger_mixes_the_teacher_out_and_the_student_learns_it(teacher, tmp_pat
     torch.testing.assert_close(executed, alg.student.output_mean)  # β = 0: the student acts alone
     behaviour = [loss["behavior"] for loss, _ in losses]
     print("behaviour loss per update:", [round(x, 4) for x in behaviour])
-    assert behaviour[-1] < 0.5 * behaviour[0]
+    # each update's loss is over its own rollout (and the student's normaliser moves after each), so
+    # single updates are noisy: the last two against the first two (seeds 0, 1, 2: 0.43, 0.17, 0.37)
+    assert sum(behaviour[2:]) < 0.5 * sum(behaviour[:2])
 
 
 def test_distilled_student_trains_exports_and_resumes(teacher, tmp_path):
