@@ -175,3 +175,19 @@ def test_compact_resume_round_trips(tmp_path):
     assert "optimizer_state_dict" not in ckpt and ckpt["actor_state_dict"]["mlp.0.weight"].dtype == torch.float16
     assert ckpt["critic_state_dict"]["mlp.0.weight"]["int8"].dtype == torch.int8
 
+
+
+def test_the_rl_package_keeps_one_concern_per_module():
+    """rsl-rl's layout: the runner in one module, one per learner, the checkpoint format apart, no
+    module over 400 lines; the names tests and scripts import from ``rl.train`` still come from there."""
+    from pacman_rl.rl import checkpoint, console, learners, runner
+    from pacman_rl.rl import train as entry
+
+    rl = Path(entry.__file__).parent
+    sizes = {p.name: len(p.read_text().splitlines()) for p in rl.glob("*.py")}
+    assert max(sizes.values()) <= 400, sizes
+    assert entry.PacmanRunner is runner.PacmanRunner and entry.rsl_rl_config is learners.rsl_rl_config
+    assert entry.compact_checkpoint is checkpoint.compact_checkpoint and entry.CURVE_FIELDS is console.CURVE_FIELDS
+    for name in ("train", "amp_config", "learning_curve_values", "RESUME_LIMIT_BYTES", "env_options", "CPU_WORLDS",
+                 "_Progress"):
+        assert hasattr(entry, name), name
