@@ -85,11 +85,11 @@ def _shown(value) -> str:
 
 
 def config_changes(before: dict, after: dict) -> list[str]:
-    """``key old → new`` for every field whose value differs between two config dicts."""
+    """``key old → new`` for every field of both config dicts whose value differs (a field that
+    only one has, such as one added since an old checkpoint was written, is no change)."""
     a, b = flatten(before), flatten(after)
     norm = lambda v: list(v) if isinstance(v, tuple) else v  # noqa: E731
-    return [f"{k} {_shown(a.get(k))} → {_shown(b.get(k))}" for k in sorted(a.keys() | b.keys())
-            if norm(a.get(k)) != norm(b.get(k))]
+    return [f"{k} {_shown(a[k])} → {_shown(b[k])}" for k in sorted(a.keys() & b.keys()) if norm(a[k]) != norm(b[k])]
 
 
 class _Dumper(yaml.SafeDumper):

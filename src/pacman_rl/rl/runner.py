@@ -70,6 +70,7 @@ class PacmanRunner(OnPolicyRunner):
         self.clock = IterationClock()
         self.iteration_started: float | None = None
         self.saved_once = False
+        self.saved_at: int | None = None
         self.warmed_up = False
         """A warm-up iteration ran and the first update since has not been announced yet."""
         self.warned_overflow: set[str] = set()
@@ -157,7 +158,7 @@ class PacmanRunner(OnPolicyRunner):
         self._announce_warmup()
         steps = self.cfg["num_steps_per_env"]
         try:
-            with Progress(self.progress_every_s) as progress:
+            with Progress(self.progress_every_s if self.rank == 0 else math.inf) as progress:
                 for it in range(self.iterations_done, self.target):
                     start, self.iteration_started = time.time(), time.monotonic()
                     warming = self.warmup_left() > 0
@@ -302,6 +303,9 @@ class PacmanRunner(OnPolicyRunner):
         and the exports; then only the newest ``train.keep_checkpoints`` stay. A stop request's
         second signal waits until they are written."""
         path = Path(self.logger.log_dir) / f"model_{self.iterations_done}.pt"
+        if self.saved_at == self.iterations_done:  # the last iteration's save (every save_interval) stands
+            return path
+        self.saved_at = self.iterations_done
         stop = self.stop_request
         if stop is not None:
             stop.saving = True
