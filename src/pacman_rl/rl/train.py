@@ -152,7 +152,7 @@ class StopRequest:
             raise KeyboardInterrupt
         self.signal = sig
         left = self.seconds_left()
-        when = "" if left is None else f", about {left:.0f} s from now"
+        when = "" if left is None or left < 1 else f", about {left:.0f} s from now"
         _say(f"stopping after this iteration{when} (Ctrl-C again abandons it)")
 
     def __exit__(self, *exc) -> None:
