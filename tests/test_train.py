@@ -31,7 +31,8 @@ def _amp():
 def state_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("state_run")
     train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=2"], run_dir=str(out))
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)  # module-scoped: pytest's retention policy keeps it otherwise
 
 
 def test_run_writes_checkpoints_and_exports(state_run):
@@ -93,7 +94,8 @@ def test_bad_training_input(tmp_path):
 
 
 def test_two_processes_with_gloo(tmp_path):
-    """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes alone."""
+    """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes and
+    prints alone (the header and the iteration line once, not once per process)."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
            shutil.which("pacman-train"), "--config", "none_state.yaml", "--run-dir", str(tmp_path / "run"),
@@ -102,6 +104,8 @@ def test_two_processes_with_gloo(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "run" / "latest.pt").is_file()
     assert len(list((tmp_path / "run").glob("events.out.tfevents*"))) == 1  # only rank 0 logs
+    assert proc.stdout.count("pacman-train none_state.yaml: PPO on cpu") == 1, proc.stdout
+    assert proc.stdout.count("iteration 1/1  ") == 1, proc.stdout
 
 
 def test_walk_policy_trains_on_commands(tmp_path):
@@ -171,3 +175,19 @@ def test_compact_resume_round_trips(tmp_path):
     assert "optimizer_state_dict" not in ckpt and ckpt["actor_state_dict"]["mlp.0.weight"].dtype == torch.float16
     assert ckpt["critic_state_dict"]["mlp.0.weight"]["int8"].dtype == torch.int8
 
+
+
+def test_the_rl_package_keeps_one_concern_per_module():
+    """rsl-rl's layout: the runner in one module, one per learner, the checkpoint format apart, no
+    module over 400 lines; the names tests and scripts import from ``rl.train`` still come from there."""
+    from pacman_rl.rl import checkpoint, console, learners, runner
+    from pacman_rl.rl import train as entry
+
+    rl = Path(entry.__file__).parent
+    sizes = {p.name: len(p.read_text().splitlines()) for p in rl.glob("*.py")}
+    assert max(sizes.values()) <= 400, sizes
+    assert entry.PacmanRunner is runner.PacmanRunner and entry.rsl_rl_config is learners.rsl_rl_config
+    assert entry.compact_checkpoint is checkpoint.compact_checkpoint and entry.CURVE_FIELDS is console.CURVE_FIELDS
+    for name in ("train", "amp_config", "learning_curve_values", "RESUME_LIMIT_BYTES", "env_options", "CPU_WORLDS",
+                 "_Progress"):
+        assert hasattr(entry, name), name

@@ -5,9 +5,9 @@ export interface, reached through the model's ``class_name``) for an observation
 contract says: the proprioceptive history first, then K masked depth frames of 9 × 16, newest
 first. The proprioceptive part goes through the running normaliser; the depth frames, already in
 [0, 1] with empty pixels at exactly 1, go unnormalised, as nearness 1 − d, through two 3 × 3
-convolutions (the frames as channels, the second with stride 2) into a small latent; the MLP head reads both. A ball a few
-pixels wide is then the same pattern wherever it is in the image, which an MLP over 576 separate
-pixels must learn pixel by pixel. The export (``as_jit``) takes the same flat observation, so
+convolutions (the frames as channels, the second with stride 2) into a small latent; the MLP head
+reads both. A ball a few pixels wide is then the same pattern wherever it is in the image, which
+an MLP over 576 separate pixels must learn pixel by pixel. The export (``as_jit``) takes the same flat observation, so
 ``policy.json``, the deploy loop and the benchmark see no difference.
 """
 
