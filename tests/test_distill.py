@@ -182,10 +182,10 @@ def test_a_conv_student_trains_exports_and_runs_in_the_deploy_loop(teacher, tmp_
     cfg = load_config("link_cbf_fixedcam.yaml", conv)
     env = DodgeEnv(cfg)
     runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
-    runner.load(str(run / "latest.pt"))
+    runner.load(str(run / "resume.pt"))  # the student as its resume file restores it: the export's weights
     obs = env.get_observations()
     with torch.no_grad():
-        torch.testing.assert_close(module(obs["actor"]), runner.alg.student(obs), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(module(obs["actor"]), runner.alg.student(obs), atol=1e-6, rtol=1e-6)
     stats = DeployLoop(run / "export", MujocoBackend(), realtime=False).run(0.4)
     assert len(stats.latencies) == 20 and all(np.isfinite(t).all() for t in stats.targets)
     with pytest.raises(ConfigError, match="train.actor_network = conv is for a camera policy"):

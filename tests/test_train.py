@@ -62,8 +62,12 @@ def test_export_reproduces_the_training_policy(state_run):
     with torch.no_grad():
         expect = runner.alg.get_policy()(obs)  # deterministic mean action
         got = module(obs["actor"])
-    assert got.shape == (8, 29)
-    assert torch.equal(got, expect)
+        assert got.shape == (8, 29) and meta["weights"] == "float16"
+        torch.testing.assert_close(got, expect, atol=5e-3, rtol=0)  # the export keeps its weights in fp16
+        for name, param in runner.alg.actor.named_parameters():  # ... and is exactly the policy so rounded
+            if "normalizer" not in name:
+                param.copy_(param.half().float())
+        torch.testing.assert_close(got, runner.alg.get_policy()(obs), atol=1e-6, rtol=1e-6)
 
 
 def test_resume_continues_iterations_and_optimiser(state_run, tmp_path):
@@ -172,8 +176,19 @@ def test_compact_resume_round_trips(tmp_path):
     torch.testing.assert_close(ratios_b, ratios_a, rtol=1e-2, atol=1e-3)  # the fp16 actor
     torch.testing.assert_close(values_b, values_a, rtol=0, atol=1e-2)  # the int8 critic
     ckpt = torch.load(resume, weights_only=False)
-    assert "optimizer_state_dict" not in ckpt and ckpt["actor_state_dict"]["mlp.0.weight"].dtype == torch.float16
-    assert ckpt["critic_state_dict"]["mlp.0.weight"]["int8"].dtype == torch.int8
+    assert "optimizer_state_dict" not in ckpt and ckpt["critic_state_dict"]["mlp.0.weight"]["int8"].dtype == torch.int8
+    # the policy's weights are not repeated: they are the fp16 export's, written with it
+    assert "mlp.0.weight" in ckpt["acting_export"]["entries"] and "mlp.0.weight" not in ckpt["actor_state_dict"]
+    export = tmp_path / "a" / "export" / "policy.pt"
+    assert torch.jit.load(str(export)).state_dict()["mlp.0.weight"].dtype == torch.float16
+    from pacman_rl.rl.checkpoint import read_checkpoint
+
+    export.rename(export.with_suffix(".moved"))
+    with pytest.raises(FileNotFoundError, match="keep resume.pt and export/ together"):
+        read_checkpoint(resume)
+    (tmp_path / "a" / "export" / "model_1" / "policy.pt").rename(export)  # another checkpoint's export
+    with pytest.raises(ValueError, match="not the export written with it"):
+        read_checkpoint(resume)
 
 
 

@@ -956,7 +956,6 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("train.amp.replay_size", t.amp.replay_size >= 1, at_least_1),
         ("train.amp.max_grad_norm", t.amp.max_grad_norm > 0, positive),
         ("train.distill.learning_rate", t.distill.learning_rate > 0, positive),
-        ("train.distill.epochs", t.distill.epochs >= 1, at_least_1),
         ("train.distill.max_grad_norm", t.distill.max_grad_norm > 0, positive),
         ("train.max_minutes", t.max_minutes >= 0, "must be ≥ 0 (0: no limit)"),
         ("train.amp.task_share", 0 <= t.amp.task_share <= 1, unit),

@@ -175,14 +175,25 @@ def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iterations: int) ->
     }
 
 
-def export_policy(actor, out_dir: Path, metadata: dict) -> Path:
-    """Write ``out_dir/policy.pt`` (TorchScript of ``actor.as_jit()``) and ``out_dir/policy.json``."""
+EXPORT_WEIGHTS = "float16"
+"""The exported weights' storage type: every network but the observation normaliser in fp16
+(half the file, so every cell of the grid fits in the repository); ``load_policy`` casts them to
+fp32, in which the policy runs. Call ``.float()`` after a plain ``torch.jit.load``."""
+
+
+def export_policy(actor, out_dir: Path, metadata: dict) -> torch.jit.ScriptModule:
+    """Write ``out_dir/policy.pt`` (TorchScript of ``actor.as_jit()``, its weights stored as
+    ``EXPORT_WEIGHTS``) and ``out_dir/policy.json``; returns the module as written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     module = torch.jit.script(actor.as_jit().to("cpu").eval())
+    for name, child in module.named_children():
+        if "normalizer" not in name:  # its running statistics keep fp32 (tiny variances)
+            child.half()
     atomic_write(out_dir / "policy.pt", lambda p: module.save(str(p)))
-    atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(metadata, indent=1)))
-    return out_dir / "policy.pt"
+    meta = {**metadata, "weights": EXPORT_WEIGHTS}
+    atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(meta, indent=1)))
+    return module
 
 
 def resolve_export(path: str | Path, what: str) -> Path:
@@ -216,7 +227,7 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
     if meta.get("format") != POLICY_FORMAT:
         raise ValueError(f"{meta_path}: unknown format {meta.get('format')!r}, expected {POLICY_FORMAT}")
     try:
-        module = torch.jit.load(str(path), map_location="cpu")
+        module = torch.jit.load(str(path), map_location="cpu").float()  # fp16-stored weights run in fp32
     except Exception as err:  # noqa: BLE001 - truncated or not a TorchScript archive
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ValueError(f"cannot load policy {path} (truncated or not a TorchScript export?): {first}") from None

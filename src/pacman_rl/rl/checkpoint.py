@@ -11,6 +11,7 @@ saved dict and decides when to save.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -22,9 +23,14 @@ import torch
 
 from pacman_rl.contract import atomic_write
 
-RESUME_FORMAT = "pacman_rl.resume/2"
-OLD_RESUME_FORMATS = ("pacman_rl.resume/1",)
-"""Earlier compact formats that still load (format 1: every weight in fp16, rsl-rl 5.5)."""
+RESUME_FORMAT = "pacman_rl.resume/3"
+OLD_RESUME_FORMATS = ("pacman_rl.resume/1", "pacman_rl.resume/2")
+"""Earlier compact formats that still load (format 1: every weight in fp16, rsl-rl 5.5; format 2:
+the acting network always in the file)."""
+ACTING_EXPORT = "export/policy.pt"
+"""Where a run's resume file finds the weights of its acting network (format 3): the export
+written with it, beside it (``resume.pt`` + ``export/`` travel together, as ``policies/<cell>/``
+does); the file keeps only what the export lacks (the action distribution's parameters)."""
 RESUME_LIMIT_BYTES = 5 * 2**20
 """A compact resume file stays under this (5 MiB), so every trained cell can live in the repo."""
 ACTING_NETWORKS = ("actor_state_dict", "student_state_dict")
@@ -60,44 +66,81 @@ def _pack(name: str, value: torch.Tensor, acting: bool):
     return value.half() if acting or value.dim() < 2 else _int8(value)
 
 
-def compact_checkpoint(saved: dict) -> dict:
+def state_digest(state: dict) -> str:
+    """SHA-256 of a state dict's names, dtypes, shapes and bytes (which export a resume file belongs to)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous().reshape(-1)
+        h.update(f"{name}:{t.dtype}:{tuple(state[name].shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def compact_checkpoint(saved: dict, export_state: dict | None = None) -> dict:
     """The resume file of a full checkpoint: the acting network in fp16, the other networks'
     matrices in int8 (per-row scales; vectors fp16), observation normalisers and integer buffers
     unchanged, optimiser states and rebuildable networks (``REBUILT``, ``DROPPED``) left out (a
     resumed run restarts Adam at the saved learning rate), the rest (iteration, counters,
-    learning rate, config) as is. Under 5 MiB for every cell config with AMP, either algorithm."""
+    learning rate, config) as is. With ``export_state`` (the state dict of the export written with
+    it, ``ACTING_EXPORT``) the acting network's entries that the export holds are left out too, and
+    named with the export's digest. Under 5 MiB for every cell config with AMP, either algorithm."""
     out = {"format": RESUME_FORMAT}
     for key, value in saved.items():
         if key.endswith("optimizer_state_dict") or key in REBUILT or key in DROPPED:
             continue
         if key.endswith("_state_dict"):
-            value = {k: _pack(k, v, key in ACTING_NETWORKS) for k, v in value.items()}
+            acting = key in ACTING_NETWORKS
+            if acting and export_state is not None:
+                shared = sorted(k for k, v in value.items() if k in export_state and export_state[k].shape == v.shape)
+                out["acting_export"] = {"network": key, "file": ACTING_EXPORT, "entries": shared,
+                                        "digest": state_digest({k: export_state[k] for k in shared})}
+                value = {k: v for k, v in value.items() if k not in shared}
+            value = {k: _pack(k, v, acting) for k, v in value.items()}
         out[key] = value
     return out
 
 
-def expand_checkpoint(compact: dict) -> dict:
-    """The inverse of ``compact_checkpoint`` up to rounding: fp32 weights, rebuilt networks."""
+def expand_checkpoint(compact: dict, path: str | Path | None = None) -> dict:
+    """The inverse of ``compact_checkpoint`` up to rounding: fp32 weights, rebuilt networks, and
+    (format 3) the acting network's weights read from the export beside ``path``."""
     def unpack(v):
         if isinstance(v, dict):
             return v["int8"].float() * v["scale"]
         return v.float() if v.dtype == torch.float16 else v
+    ref = compact.get("acting_export")
     out = {key: ({k: unpack(v) for k, v in value.items()} if key.endswith("_state_dict") else value)
-           for key, value in compact.items() if key != "format"}
+           for key, value in compact.items() if key not in ("format", "acting_export")}
+    if ref is not None:
+        out[ref["network"]].update(_acting_from_export(ref, Path(path or ".")))
     for key, source in REBUILT.items():
         if source in out and "log_alpha" in out:  # an off-policy checkpoint: its critics have targets
             out[key] = {k: v.clone() for k, v in out[source].items()}
     return out
 
 
+def _acting_from_export(ref: dict, path: Path) -> dict:
+    """The acting network's entries of a format-3 resume file at ``path``, from its export."""
+    export = path.parent / ref["file"]
+    if not export.is_file():
+        raise FileNotFoundError(f"{path}: its policy's weights are in {export}, written with it, which is missing "
+                                "(keep resume.pt and export/ together, or resume from latest.pt)")
+    state = torch.jit.load(str(export), map_location="cpu").state_dict()
+    shared = {k: state[k] for k in ref["entries"] if k in state}
+    if len(shared) != len(ref["entries"]) or state_digest(shared) != ref["digest"]:
+        raise ValueError(f"{path}: {export} is not the export written with it (a later or earlier checkpoint's): "
+                         "resume from latest.pt, or publish resume.pt and export/ of one checkpoint together")
+    return {k: v.float() if v.is_floating_point() else v for k, v in shared.items()}
+
+
 # ---------------------------------------------------------------------------- writing and keeping
 
 
-def write_checkpoint(saved: dict, path: Path) -> None:
-    """``path`` (``model_<n>.pt``), ``latest.pt`` (the same file) and ``resume.pt`` beside it."""
+def write_checkpoint(saved: dict, path: Path, export_state: dict | None = None) -> None:
+    """``path`` (``model_<n>.pt``), ``latest.pt`` (the same file) and ``resume.pt`` beside it
+    (taking its acting network from the export of ``export_state``, already written)."""
     atomic_write(path, lambda p: torch.save(saved, p))
     atomic_write(path.with_name("latest.pt"), lambda p: _link_or_copy(path, p))
-    atomic_write(path.with_name("resume.pt"), lambda p: torch.save(compact_checkpoint(saved), p))
+    atomic_write(path.with_name("resume.pt"), lambda p: torch.save(compact_checkpoint(saved, export_state), p))
 
 
 def _link_or_copy(source: Path, target: Path) -> None:
@@ -195,7 +238,7 @@ def read_checkpoint(path: str | Path, map_location: str | None = "cpu") -> dict:
     if fmt is not None and fmt != RESUME_FORMAT and fmt not in OLD_RESUME_FORMATS:
         raise ValueError(f"{path}: unknown resume format {fmt!r} (this version reads {RESUME_FORMAT})")
     if fmt is not None:
-        loaded = expand_checkpoint(loaded)
+        loaded = expand_checkpoint(loaded, path)
         loaded["compact"] = True
     return loaded
 

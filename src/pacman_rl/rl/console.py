@@ -79,7 +79,13 @@ def append_curve_row(path: Path, row: dict) -> None:
         writer = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
         if new:
             writer.writeheader()
-        writer.writerow(row)
+        writer.writerow({k: _significant(v) for k, v in row.items()})
+
+
+def _significant(value, digits: int = 6):
+    """A float of a ``curve.csv`` row to ``digits`` significant digits (a published cell's curve
+    stays small); other values as they are."""
+    return float(f"{value:.{digits}g}") if isinstance(value, float) and math.isfinite(value) else value
 
 
 # ---------------------------------------------------------------------------- small formats

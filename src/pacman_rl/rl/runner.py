@@ -334,11 +334,11 @@ class PacmanRunner(OnPolicyRunner):
                              "wall_seconds": self.wall_seconds}
         saved["learning_rate"] = float(self.alg.learning_rate)
         path = Path(path)
-        ckpt.write_checkpoint(saved, path)
         meta = policy_metadata(self.pacman_cfg, self.env.layout, self.env.num_actor_obs, self.iterations_done)
         actor = self.alg.get_policy()
         export_policy(actor, path.parent / "export" / path.stem, meta)
-        export_policy(actor, path.parent / "export", meta)  # the latest checkpoint's export, kept current
+        latest = export_policy(actor, path.parent / "export", meta)  # the latest checkpoint's export, kept current
+        ckpt.write_checkpoint(saved, path, latest.state_dict())  # resume.pt takes the policy's weights from it
 
     def _check_shapes(self, path, loaded: dict) -> None:
         """One line when a checkpoint's weights have other shapes than this config's (naming the
