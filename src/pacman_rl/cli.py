@@ -171,18 +171,27 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--jobs", type=int, default=1, help="--grid: entries evaluated at once (worker processes)")
     ap.add_argument("--barrier-filter", action="store_true",
                     help="execute the Joint-CBF projection of the policy's targets (+filter)")
-    ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
+    ap.add_argument("--ball-source", default=None, choices=["truth", "estimator"],
                     help="what a state policy's ball terms and the +filter read: the simulator's truth, or the "
-                         "estimate from the head camera's noisy masked depth (estimator.py)")
+                         "estimate from the head camera's noisy masked depth (estimator.py); default: what the "
+                         "policy was trained on (policy.json), else truth; --grid: the truth-trained cells' "
+                         "(default truth)")
+    ap.add_argument("--gimbal-aim", default=None, choices=["oracle", "tracker"],
+                    help="a gimbal policy's aim: the true ball (oracle) or the estimate from the gimbal camera's own "
+                         "depth (tracker); default: the one it was trained with (policy.json)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
         from pacman_rl.eval.benchmark import evaluate, run_grid
 
+        if args.grid is not None and args.gimbal_aim is not None:
+            raise ValueError("--gimbal-aim is for one --policy: the grid runs each gimbal cell with the aim it was "
+                             "trained with (its own row)")
+
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
-                     regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source,
+                     regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source or "truth",
                      handover=args.handover)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
@@ -194,7 +203,8 @@ def eval_main(argv=None) -> None:
                   "PATH/policy.pt to evaluate a trained policy", flush=True)
         result = evaluate(args.policy or "statue", args.throws, args.seed, args.regime or "reset", args.device,
                           args.num_envs, args.out, args.perception, args.barrier_filter, args.walk_policy,
-                          args.rounds, args.record, args.record_throws, args.ball_source, args.handover)
+                          args.rounds, args.record, args.record_throws, args.ball_source, args.handover,
+                          args.gimbal_aim)
         print(result.summary())
 
     _run(run, ap.parse_args(argv))
@@ -219,6 +229,9 @@ def play_main(argv=None) -> None:
                          "(estimator.py)")
     ap.add_argument("--filter", "--barrier-filter", dest="barrier_filter", action="store_true",
                     help="+filter: send the Joint-CBF projection of each target (needs a ball: --ball-source)")
+    ap.add_argument("--gimbal-aim", default=None, choices=["oracle", "tracker"],
+                    help="mujoco backend, gimbal policy: what points the gimbal, the true ball (oracle) or the robot's "
+                         "estimate from its own camera (tracker); default: the one it was trained with (policy.json)")
     ap.add_argument("--handover", default="throw", choices=["throw", "station"],
                     help="with --walk-policy: the walk policy keeps the robot until a throw is detected, then the "
                          "dodge policy takes over at once (throw, the paper's), or the dodge policy takes over once "
@@ -228,16 +241,20 @@ def play_main(argv=None) -> None:
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
-        from pacman_rl.contract import load_policy
+        from pacman_rl.contract import load_policy, trained_with
         from pacman_rl.deploy.loop import DeployLoop
         from pacman_rl.envs.launcher import seeded_throws
 
         meta = load_policy(args.policy)[1]
+        gimbal = meta.get("perception") == "gimbal"
+        if args.gimbal_aim is not None and not gimbal:
+            raise ValueError(f"--gimbal-aim points a gimbal: this {meta.get('perception')} policy has none")
         sim = None
         if args.backend == "mujoco" or args.dry_run:
             from pacman_rl.deploy.mujoco_backend import MujocoBackend
 
-            sim = MujocoBackend(gimbal=meta.get("perception") == "gimbal")
+            aim = (args.gimbal_aim or trained_with(meta, "gimbal_aim", "oracle")) if gimbal else "oracle"
+            sim = MujocoBackend(gimbal=gimbal, gimbal_aim=aim)
         if args.backend == "mujoco":
             backend = sim
         else:

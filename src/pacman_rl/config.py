@@ -239,6 +239,28 @@ class EstimatorCfg:
 
 
 @dataclass
+class TrackerCfg:
+    """The tracker-aimed gimbal (``env.gimbal_aim=tracker``; the aim rule is
+    ``contract.GimbalTracker``): the gimbal pitch from the ball-state estimate of the gimbal
+    camera's own masked depth, as the robot would aim it. Angles in degrees, times in s."""
+
+    max_rate: float = 360.0
+    """Rate limit of the pitch command, deg/s (7.2° per 50 Hz step): what a small camera gimbal's
+    servo follows; the scene's gimbal servo (20 Hz, critically damped) settles within a step."""
+    lead_time: float = 0.04
+    """The aim point is the estimate led by this much of its velocity, s: the command acts after
+    the frame it comes from (one control step) and the servo lags it (about one more)."""
+    hold_time: float = 0.2
+    """Without a track to follow the last command is held this long (a track that coasts out of
+    view or drops for a few frames), then the command returns to the nominal pitch (0: the
+    mount's 20°) at ``max_rate``, so the next throw starts there; 0 returns at once."""
+    min_closing_speed: float = 1.0
+    """A valid track is followed only while the ball closes on the camera faster than this, m/s
+    (a thrown ball at 4–15 m/s): a ball lying or rolling in view, or one that has passed the
+    robot, leaves the gimbal at its nominal pitch."""
+
+
+@dataclass
 class BarrierCfg:
     """Link-CBF and Joint-CBF parameters (SPEC §6)."""
 
@@ -415,13 +437,24 @@ class EnvCfg:
     target is executed); joint_cbf_filter (EVALUATION ONLY: executes the Joint-CBF projection
     q + v*·Δt of the policy's target, computed from the ball state of ``ball_source``)."""
     ball_source: Literal["truth", "estimator"] = "truth"
-    """What the state-oracle observation and the Joint-CBF projection read of the ball: the
-    simulator's ground truth (training, the paper's protocol), or ``estimator``: the estimate of
+    """What the state-oracle observation and the +filter's projection read of the ball: the
+    simulator's ground truth (the paper's protocol), or ``estimator``: the estimate of
     ``estimator.py`` from the env's own head camera (``env.estimator``: its supersampled masked
     depth with the training's depth noise), as the robot would have it; where it has no valid
-    track the oracle sees the parked ball and the projection is off. The critic and the rewards
-    keep the truth."""
+    track the oracle sees the parked ball and the projection is off. In training too (a state
+    cell trained on the estimate, ``configs/link_cbf_state_est.yaml``): only the actor's ball
+    terms read it; the critic's privileged ball, the rewards, the barriers' training terms (the
+    Link-CBF row, the joint_cbf cells' shaping and executed projection), the hits and the
+    launcher keep the truth."""
     estimator: EstimatorCfg = field(default_factory=EstimatorCfg)
+    gimbal_aim: Literal["oracle", "tracker"] = "oracle"
+    """Gimbal perception: what points the gimbal. ``oracle`` (the paper's): the true ball while a
+    throw is in flight (``contract.gimbal_target``). ``tracker``: the estimate of ``estimator.py``
+    from the gimbal camera's own masked depth (rendered at ``env.estimator.supersample`` × (16 × 9),
+    with the training's depth noise where ``env.estimator.input_noise``), aimed by
+    ``contract.GimbalTracker`` (``env.tracker``), as the robot would. The policy's observation is
+    the same either way."""
+    tracker: TrackerCfg = field(default_factory=TrackerCfg)
     history: int = 4
     """Frames of proprioceptive history (term-major)."""
     base_height_target: float = 0.76
@@ -903,6 +936,16 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.estimator.min_frames", env.estimator.min_frames >= 1, at_least_1),
         ("env.estimator.max_missed", env.estimator.max_missed >= 0, "must be ≥ 0"),
         ("env.estimator.max_rejected", env.estimator.max_rejected >= 1, at_least_1),
+        ("env.gimbal_aim", env.gimbal_aim == "oracle" or env.perception == "gimbal",
+         "is for a gimbal policy (env.perception gimbal)"),
+        ("env.ball_source", env.ball_source == "truth" or env.perception == "state"
+         or env.barrier == "joint_cbf_filter",
+         "feeds a state-oracle policy's ball terms and the +filter (env.barrier joint_cbf_filter, evaluation): "
+         f"this {env.perception} cell with barrier {env.barrier} reads neither"),
+        ("env.tracker.max_rate", env.tracker.max_rate > 0, positive),
+        ("env.tracker.lead_time", env.tracker.lead_time >= 0, "must be ≥ 0 (0: aim at the estimate itself)"),
+        ("env.tracker.hold_time", env.tracker.hold_time >= 0, "must be ≥ 0 (0: return to nominal at once)"),
+        ("env.tracker.min_closing_speed", env.tracker.min_closing_speed >= 0, "must be ≥ 0"),
         ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
         ("env.handover.fraction", 0 <= env.handover.fraction <= 1, unit),
         ("env.handover.fraction", env.handover.fraction == 0 or bool(env.handover.walk_policy),

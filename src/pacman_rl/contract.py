@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from pacman_rl.config import Config, SimCfg, config_to_dict
+from pacman_rl.config import Config, SimCfg, TrackerCfg, config_to_dict
 from pacman_rl.robot import g1
 from pacman_rl.rotations import quat_to_matrix
 
@@ -136,6 +136,67 @@ def gimbal_target(torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_po
     return torch.where(active, pitch, torch.zeros_like(pitch))
 
 
+class GimbalTracker:
+    """The tracker's aim (``env.gimbal_aim=tracker``): the gimbal pitch command of N gimbals from
+    the ball-state estimate of their own camera (``estimator.BallEstimate``: position, velocity,
+    validity, world frame), one ``command`` per control step. The one home of the rule: the
+    training env (``envs/perception.py``) and the deploy MuJoCo robot (``deploy/mujoco_backend.py``)
+    both call it.
+
+    - A valid track that closes on the camera faster than ``min_closing_speed`` is followed: the
+      target is ``gimbal_target`` of the estimate led by ``lead_time`` (within ± gimbal_range).
+    - Without one (no track yet, a lost track, a ball at rest or moving away) the last command is
+      held for ``hold_time``, then the target is the nominal pitch 0.
+    - The command moves toward its target by at most ``max_rate`` · dt per step.
+    - ``reset`` puts worlds at the nominal pitch with no track (an episode's start), and the rule
+      brings every gimbal back to nominal between throws, so each throw starts there.
+
+    Torch work on (N, …) tensors only, state updated in place (no host sync: it runs inside a
+    captured CUDA step)."""
+
+    def __init__(self, num: int, dt: float, sim_cfg: SimCfg, cfg: TrackerCfg | None = None, device="cpu",
+                 dtype=torch.float32):
+        self.cfg = cfg or TrackerCfg()
+        self.sim_cfg = sim_cfg
+        self.dt = dt
+        self.pitch = torch.zeros(num, device=device, dtype=dtype)
+        """(N,) the last pitch command, rad about the mount (0: nominal)."""
+        self.lost_time = torch.full((num,), math.inf, device=device, dtype=dtype)
+        """(N,) seconds since a track was last followed (inf: none this episode)."""
+        self.following = torch.zeros(num, dtype=torch.bool, device=device)
+        """(N,) the last command followed a track."""
+        self.mount_t = torch.tensor(g1.CAMERA_MOUNT_POS, device=device, dtype=dtype)
+        self._limit = math.radians(sim_cfg.gimbal_range)
+        self._step = math.radians(self.cfg.max_rate) * dt
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Nominal pitch and no track in the worlds of ``mask`` (N,) bool (all where None)."""
+        if mask is None:
+            mask = torch.ones_like(self.following)
+        self.pitch.masked_fill_(mask, 0.0)
+        self.lost_time.masked_fill_(mask, math.inf)
+        self.following.masked_fill_(mask, False)
+
+    def command(self, torso_pos_w: torch.Tensor, torso_quat_w: torch.Tensor, ball_pos_w: torch.Tensor,
+                ball_vel_w: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """(N,) this step's pitch command, rad, from the torso's pose (N, 3), (N, 4) and the
+        estimate after the last frame: ball position (N, 3), velocity (N, 3), validity (N,)."""
+        c = self.cfg
+        rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
+        rel = ball_pos_w - (torso_pos_w + rot @ self.mount_t)  # (N, 3) mount → ball
+        closing = -(rel * ball_vel_w).sum(-1) / rel.norm(dim=-1).clamp_min(1e-6)
+        follow = valid & (closing > c.min_closing_speed)
+        want = gimbal_target(torso_pos_w, torso_quat_w, ball_pos_w + c.lead_time * ball_vel_w, follow,
+                             self.sim_cfg, self.mount_t)  # 0 where not followed
+        lost = torch.where(follow, torch.zeros_like(self.lost_time), self.lost_time + self.dt)
+        want = torch.where(~follow & (lost <= c.hold_time), self.pitch, want)
+        pitch = (self.pitch + (want - self.pitch).clamp(-self._step, self._step)).clamp(-self._limit, self._limit)
+        self.pitch.copy_(pitch)
+        self.lost_time.copy_(lost)
+        self.following.copy_(follow)
+        return pitch.clone()
+
+
 # ---------------------------------------------------------------------------- the exported policy
 
 POLICY_FORMAT = "pacman_rl.policy/1"
@@ -157,6 +218,8 @@ def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iterations: int) ->
         "algorithm": cfg.train.learner,
         "perception": cfg.env.perception,
         "barrier": cfg.env.barrier,
+        "ball_source": cfg.env.ball_source,
+        "gimbal_aim": cfg.env.gimbal_aim,
         "obs_dim": obs_dim,
         "history": cfg.env.history,
         "layout": {name: {"start": s.start, "frames": s.frames, "dim": s.dim} for name, s in layout.items()},
@@ -183,6 +246,13 @@ def export_policy(actor, out_dir: Path, metadata: dict) -> Path:
     atomic_write(out_dir / "policy.pt", lambda p: module.save(str(p)))
     atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(metadata, indent=1)))
     return out_dir / "policy.pt"
+
+
+def trained_with(meta: dict, key: str, default: str) -> str:
+    """What the policy of ``policy.json`` ``meta`` was trained with: its ``key`` (``ball_source``,
+    ``gimbal_aim``), else its saved config's ``env.<key>`` (exports from before the key), else
+    ``default``."""
+    return meta.get(key) or ((meta.get("config") or {}).get("env") or {}).get(key) or default
 
 
 def resolve_export(path: str | Path, what: str) -> Path:

@@ -87,6 +87,22 @@ def project(point_c: torch.Tensor, camera: CameraModel) -> torch.Tensor:
     return torch.stack([camera.width / 2 + f * point_c[..., 0] / z, camera.height / 2 - f * point_c[..., 1] / z], -1)
 
 
+def in_view(point_w: torch.Tensor, cam_pos_w: torch.Tensor, cam_rot_w: torch.Tensor, camera: CameraModel,
+            radius: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """(N,) bool: spheres of ``radius`` (N,) (0: points) centred at ``point_w`` (N, 3) that reach into
+    the view of the cameras at ``cam_pos_w`` (N, 3) with orientation ``cam_rot_w`` (N, 3, 3)
+    (camera → world, MuJoCo's ``cam_xmat``): in front of the camera and within ``radius`` of each
+    of the four side planes of its view (the frustum test: part of the sphere projects inside the
+    image; with radius 0, its centre)."""
+    p = (cam_rot_w.transpose(-1, -2) @ (point_w - cam_pos_w).unsqueeze(-1)).squeeze(-1)  # (N, 3)
+    tx, ty = 0.5 * camera.width / camera.focal, 0.5 * camera.height / camera.focal  # half-extents at depth 1
+    ahead = -p[..., 2]
+    inside = ahead > 0
+    for side, tan in ((p[..., 0], tx), (-p[..., 0], tx), (p[..., 1], ty), (-p[..., 1], ty)):
+        inside = inside & ((side - tan * ahead) / math.sqrt(1.0 + tan * tan) <= radius)
+    return inside
+
+
 # ---------------------------------------------------------------------------- the measurement
 
 

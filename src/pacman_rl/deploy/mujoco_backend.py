@@ -3,7 +3,10 @@ depth image with a ball mask from MuJoCo's ray casting (``mj_multiRay``, no Open
 that replays the benchmark's seeded throws.
 
 Implements ``RobotBackend`` with every capability (robot state, ground-truth base pose and ball
-state, the depth camera, the gimbal where the scene has one, hit and fall events): each
+state, the depth camera, the gimbal where the scene has one, hit and fall events). The gimbal is
+aimed as in training (``gimbal_aim``): by the oracle at the true ball, or by the tracker
+(``contract.GimbalTracker``, the env's rule) at the estimate of ``estimator.py`` from this robot's
+own camera, so a gimbal policy runs without the simulator's truth. Each
 ``send_targets`` advances the simulation by one control step
 (``substeps`` physics steps, each preceded by the release's motor model ``g1.motor_command`` when
 ``SimCfg.motor_model`` is on), so the loop's clock is the simulation's. The camera sees what the
@@ -18,8 +21,8 @@ import mujoco
 import numpy as np
 import torch
 
-from pacman_rl.config import EnvCfg, SimCfg, ThrowCfg
-from pacman_rl.contract import gimbal_target
+from pacman_rl.config import EnvCfg, EstimatorCfg, SimCfg, ThrowCfg, TrackerCfg
+from pacman_rl.contract import GimbalTracker, gimbal_target
 from pacman_rl.deploy.backend import (
     BALL_STATE,
     BASE_POSE,
@@ -40,13 +43,21 @@ from pacman_rl.sim.scene import BALL_GROUP, BALL_PARK, ROBOT_COLLISION_GROUP, Sc
 
 
 class MujocoBackend(RobotBackend):
-    """A G1 in CPU MuJoCo with a ray-cast depth camera, an oracle-aimed gimbal (``gimbal=True``)
-    and a seeded ball thrower. A thrown ball is live for ``ThrowCfg.max_flight`` s, as in training:
-    any contact with the robot meanwhile is a hit, also after a bounce; then it is parked."""
+    """A G1 in CPU MuJoCo with a ray-cast depth camera, a gimbal (``gimbal=True``) aimed by the
+    oracle or the tracker (``gimbal_aim``; ``estimator_cfg``, ``tracker_cfg``: the tracker's
+    estimator and aim) and a seeded ball thrower. A thrown ball is live for ``ThrowCfg.max_flight``
+    s, as in training: any contact with the robot meanwhile is a hit, also after a bounce; then it
+    is parked."""
 
     name = "the MuJoCo robot"
 
-    def __init__(self, sim_cfg: SimCfg | None = None, image_size: tuple[int, int] = (64, 36), gimbal: bool = False):
+    def __init__(self, sim_cfg: SimCfg | None = None, image_size: tuple[int, int] = (64, 36), gimbal: bool = False,
+                 gimbal_aim: str = "oracle", estimator_cfg: EstimatorCfg | None = None,
+                 tracker_cfg: TrackerCfg | None = None):
+        if gimbal_aim not in ("oracle", "tracker"):
+            raise ValueError(f"gimbal aim {gimbal_aim!r}: expected oracle or tracker")
+        if gimbal_aim == "tracker" and not gimbal:
+            raise ValueError("gimbal aim tracker points a gimbal: build the MuJoCo robot with gimbal=True")
         self.cfg = sim_cfg or SimCfg()
         self.capabilities = frozenset({ROBOT_STATE, BASE_POSE, BALL_STATE, DEPTH_CAMERA, SIMULATED}
                                       | ({GIMBAL} if gimbal else set()))
@@ -64,6 +75,18 @@ class MujocoBackend(RobotBackend):
         self._groups[[BALL_GROUP, ROBOT_COLLISION_GROUP]] = 1
         self.ball_in_flight = False
         self._torso = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
+        self.gimbal_aim = gimbal_aim
+        """What points the gimbal: ``oracle`` (the true ball) or ``tracker`` (this robot's estimate)."""
+        self.tracker: GimbalTracker | None = None
+        """The tracker's aim (``gimbal_aim="tracker"``), fed by ``tracker_estimator``."""
+        if gimbal and gimbal_aim == "tracker":
+            from pacman_rl.estimator import BallEstimator, CameraModel
+
+            fovy = float(self.model.cam_fovy[self.index.camera])
+            self.tracker_estimator = BallEstimator(1, CameraModel(self.width, self.height, fovy), self.control_dt,
+                                                   estimator_cfg, dtype=torch.float64)
+            """The estimate the tracker aims at: this camera's depth and ball mask, its pose the simulator's."""
+            self.tracker = GimbalTracker(1, self.control_dt, self.cfg, tracker_cfg, dtype=torch.float64)
         self.reset()
 
     # ------------------------------------------------------------------ robot
@@ -77,6 +100,9 @@ class MujocoBackend(RobotBackend):
         self._thrown_at = 0.0
         self._events = {"hit": False, "fell": False}
         self._collapse = torch.zeros(1, dtype=torch.float64)
+        if self.tracker is not None:
+            self.tracker.reset()
+            self.tracker_estimator.reset()
 
     def read_state(self) -> RobotState:
         d, ix = self.data, self.index
@@ -201,12 +227,37 @@ class MujocoBackend(RobotBackend):
         return float(self.data.qpos[self.index.gimbal_qpos])
 
     def _aim_gimbal(self) -> None:
-        """The oracle aim of training (``contract.gimbal_target``) into the gimbal's servo target."""
+        """The aim of training into the gimbal's servo target, at the start of a control step: the
+        oracle's (``contract.gimbal_target`` of the true ball), or the tracker's at the estimate
+        after this step's frame."""
+        if self.tracker is not None:
+            self.aim_gimbal(self.track())
+            return
         d, ix = self.data, self.index
         t = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64).unsqueeze(0)  # noqa: E731
         pitch = gimbal_target(t(d.xpos[self._torso]), t(d.xquat[self._torso]), t(d.qpos[ix.ball_qpos][:3]),
                               torch.tensor([self.ball_in_flight]), self.cfg)
         d.ctrl[self.model.nu - 1] = float(pitch[0])
+
+    def track(self):
+        """The tracker's estimate (``estimator.BallEstimate``, N = 1) after this instant's frame of the
+        camera: its depth where the mask says ball, its pose the simulator's (as the env's)."""
+        depth, mask = self.camera()
+        d, cam = self.data, self.index.camera
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64)).unsqueeze(0)  # noqa: E731
+        masked = np.where(mask, depth, np.inf)
+        return self.tracker_estimator.update(t(masked), t(d.cam_xpos[cam]), t(d.cam_xmat[cam].reshape(3, 3)))
+
+    def aim_gimbal(self, estimate) -> float:
+        """The tracker's pitch command for ``estimate`` (an ``estimator.BallEstimate`` of one ball,
+        world frame) from the torso's current pose, into the gimbal's servo target; returns it, rad."""
+        d = self.data
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64)).unsqueeze(0)  # noqa: E731
+        pitch = self.tracker.command(t(d.xpos[self._torso]), t(d.xquat[self._torso]),
+                                     estimate.pos_w.to(torch.float64), estimate.vel_w.to(torch.float64),
+                                     estimate.valid)
+        d.ctrl[self.model.nu - 1] = float(pitch[0])
+        return float(pitch[0])
 
     def events(self) -> dict[str, bool]:
         return dict(self._events)

@@ -1,13 +1,15 @@
-"""The ball as the state-oracle observation and the Joint-CBF projection read it (``env.ball_source``).
+"""The ball as the state-oracle observation and the +filter's projection read it (``env.ball_source``),
+and the estimate that aims a tracker gimbal (``env.gimbal_aim=tracker``).
 
 Owns the choice between the simulator's ground truth and the estimate of ``estimator.py``
-computed in the batched env as the robot would compute it: the head camera rendered at
+computed in the batched env as the robot would compute it (built where either reads it): the head camera rendered at
 ``env.estimator.supersample`` × (16 × 9) with one ray per pixel (its own MuJoCo-Warp render
 context, independent of the policy's camera), the ball mask, the training's depth noise
 (``randomize_depth`` with the knobs of ``env.camera``, on its own random stream so the truth and
 the estimator runs of one seed see the same throws), the camera's pose from the simulator, and
-one ``BallEstimator`` over all worlds. It reads simulator state and never writes it; the critic,
-the rewards, hits and the launcher keep the truth.
+one ``BallEstimator`` over all worlds. In a gimbal scene the head camera is the gimbal's, so the
+estimate comes from the camera the gimbal points. It reads simulator state and never writes it;
+the critic, the rewards, the barriers' training terms, hits and the launcher keep the truth.
 
 Where the estimate has no valid track the oracle reads the parked ball (where training's oracle
 saw a ball out of play: by the world's home) with zero velocity, and the projection's gate is off.
@@ -28,14 +30,17 @@ ESTIMATOR_SEED_OFFSET = 22
 
 
 class BallSource:
-    """``truth`` or ``estimator`` ball state for N worlds (``Config.env.ball_source``)."""
+    """``truth`` or ``estimator`` ball state for N worlds (``Config.env.ball_source``); the
+    estimator runs where that or the tracker gimbal (``env.gimbal_aim=tracker``) reads it."""
 
     def __init__(self, cfg: Config, sim):
         self.mode = cfg.env.ball_source
+        """What the oracle and the +filter read: ``truth`` or ``estimator``."""
         self.sim = sim
         self.estimator: BallEstimator | None = None
-        """The estimator (``estimator`` mode)."""
-        if self.mode != "estimator":
+        """The estimator (``estimator`` mode, or a tracker gimbal)."""
+        tracker = cfg.env.perception == "gimbal" and cfg.env.gimbal_aim == "tracker"
+        if self.mode != "estimator" and not tracker:
             return
         ec = cfg.env.estimator
         self.cfg = ec
@@ -80,7 +85,7 @@ class BallSource:
         """(pos_w (N, 3), vel_w (N, 3), live (N,), radius (N,)): the truth (the simulator's ball, the
         launcher's ``live`` flag and radius), or the estimate where valid (else ``park_w`` (N, 3) at
         rest, not live) with the estimator's nominal radius."""
-        if self.estimator is None:
+        if self.mode != "estimator":
             return st["ball_pos_w"], st["ball_vel_w"], live, self.sim.ball_radius
         est = self.estimator.estimate
         valid = est.valid.unsqueeze(-1)

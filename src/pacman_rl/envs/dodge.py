@@ -249,6 +249,8 @@ class DodgeEnv(VecEnv):
         graph = torch.cuda.CUDAGraph()
         if hasattr(graph, "register_generator_state"):
             graph.register_generator_state(self.gen)
+            if self.ball_source.estimator is not None:  # the estimator input's noise has a stream of its own
+                graph.register_generator_state(self.ball_source.gen)
         torch.cuda.synchronize()
         with self.sim.recorded_by_torch(), torch.cuda.graph(graph):
             self._graph_out = self._step()
@@ -318,7 +320,8 @@ class DodgeEnv(VecEnv):
                 ctrl[:, : self.num_actions] = self.joint_cbf.target
         if self.randomize and not self.freeze_robot:
             self._push()
-        self.perception.aim(sim.qpos[:, ix.ball_qpos][:, :3], self.launcher.in_flight, ctrl)
+        self.perception.aim(sim.qpos[:, ix.ball_qpos][:, :3], self.launcher.in_flight, ctrl,
+                            self.ball_source.estimate)
         sim.step(ctrl)
         self.episode_length_buf += 1
 
@@ -395,9 +398,16 @@ class DodgeEnv(VecEnv):
         return module.to(self.device).eval()
 
     def _hold_reset_pose(self) -> None:
+        """The statue: every robot coordinate back to its reset pose, at rest (a gimbal keeps
+        its own: its servo still aims the camera)."""
         qpos, qvel = self.sim.qpos.clone(), self.sim.qvel.clone()
+        ix = self.sim.index
+        gimbal = None if ix.gimbal_qpos is None else (qpos[:, ix.gimbal_qpos].clone(),
+                                                      qvel[:, ix.gimbal_qvel].clone())
         qpos[:, : self._robot_nq] = self.reset_qpos[:, : self._robot_nq]
         qvel[:, : self._robot_nv] = 0.0
+        if gimbal is not None:
+            qpos[:, ix.gimbal_qpos], qvel[:, ix.gimbal_qvel] = gimbal
         self.sim.qpos.copy_(qpos)
         self.sim.qvel.copy_(qvel)
 
@@ -473,10 +483,15 @@ class DodgeEnv(VecEnv):
         return self.ball_source.ball(st, self.launcher.in_flight, park_w[:, :3])
 
     def _joint_cbf(self, q_target: torch.Tensor) -> B.JointCBF:
-        """The Joint-CBF of the state the policy acted on, for its target ``q_target`` (N, 29),
-        with the ball of ``env.ball_source``."""
+        """The Joint-CBF of the state the policy acted on, for its target ``q_target`` (N, 29):
+        the +filter's (``joint_cbf_filter``, evaluation) with the ball of ``env.ball_source``, the
+        joint_cbf cells' training terms (shaping, executed projection) with the true ball."""
         st, bc = self._state(), self.cfg.env.barriers
-        ball_pos_w, ball_vel_w, live, radius = self.seen_ball(st)
+        if self.cfg.env.barrier == "joint_cbf_filter":
+            ball_pos_w, ball_vel_w, live, radius = self.seen_ball(st)
+        else:
+            ball_pos_w, ball_vel_w, live, radius = (st["ball_pos_w"], st["ball_vel_w"], self.launcher.in_flight,
+                                                    self.sim.ball_radius)
         st = dict(st, ball_pos_w=ball_pos_w, ball_vel_w=ball_vel_w)
         pos, vel, gate = self._threat(st, live, bc.sensing_range)
         return B.joint_cbf(self.link_table, self._frames, pos, vel, st["ball_pos_w"], st["ball_vel_w"],

@@ -92,7 +92,7 @@ class Observations:
         ball_pos_h = rotate_yaw_inverse(st["ball_pos_w"] - st["pelvis_pos_w"], st["yaw"])
         ball_vel_h = rotate_yaw_inverse(st["ball_vel_w"] - st["base_lin_vel_w"], st["yaw"])
         seen_pos_h, seen_vel_h = ball_pos_h, ball_vel_h  # the oracle's ball: the truth, or the estimate
-        if env.ball_source.estimator is not None:
+        if env.ball_source.mode == "estimator":
             seen_pos_w, seen_vel_w, _, _ = env.seen_ball(st)
             seen_pos_h = rotate_yaw_inverse(seen_pos_w - st["pelvis_pos_w"], st["yaw"])
             seen_vel_h = rotate_yaw_inverse(seen_vel_w - st["base_lin_vel_w"], st["yaw"])

@@ -3,9 +3,12 @@
 Owns the MuJoCo-Warp render context of the head camera, the ball mask (segmentation decides which
 pixels are ball; everything else reads the far plane), low-percentile pooling of supersampled
 frames, the sim-to-real randomisations, normalisation, the per-world frame ring buffer and the
-oracle-aimed gimbal. It reads simulator state and writes only the gimbal's servo target; it knows
-nothing of rewards or policies. The pure functions (``pool_low_percentile``, ``randomize_depth``,
-``normalize_depth``) are shared with the deploy-side perception node so both build the same frame.
+gimbal's servo target: the oracle's aim at the true ball, or the tracker's at the ball-state
+estimate of the gimbal camera's own depth (``env.gimbal_aim``; the rule is
+``contract.GimbalTracker``, the estimate the env's ``BallSource``'s). It reads simulator state and
+writes only the gimbal's servo target; it knows nothing of rewards or policies. The pure functions
+(``pool_low_percentile``, ``randomize_depth``, ``normalize_depth``) are shared with the deploy-side
+perception node so both build the same frame.
 """
 
 from __future__ import annotations
@@ -17,7 +20,15 @@ import torch.nn.functional as F
 import warp as wp
 
 from pacman_rl.config import EnvCfg, PerceptionCfg, SimCfg
-from pacman_rl.contract import FRAME_H, FRAME_SIZE, FRAME_W, gimbal_target, normalize_depth, pool_low_percentile
+from pacman_rl.contract import (
+    FRAME_H,
+    FRAME_SIZE,
+    FRAME_W,
+    GimbalTracker,
+    gimbal_target,
+    normalize_depth,
+    pool_low_percentile,
+)
 from pacman_rl.robot import g1
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, ROBOT_COLLISION_GROUP
@@ -191,6 +202,12 @@ class Perception:
             self._torso = mujoco.mj_name2id(sim.mj_model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
             self._gimbal_ctrl = sim.mj_model.nu - 1
             self._mount_t = torch.tensor(CAMERA_MOUNT_POS, device=sim.torch_device)
+        self.aim_mode = cfg.gimbal_aim
+        """What points the gimbal (gimbal mode): ``oracle`` or ``tracker``."""
+        self.tracker: GimbalTracker | None = None
+        """The tracker's aim (``env.gimbal_aim=tracker``)."""
+        if self.mode == "gimbal" and self.aim_mode == "tracker":
+            self.tracker = GimbalTracker(n, sim.control_dt, sim_cfg, cfg.tracker, sim.torch_device)
 
     @property
     def dim(self) -> int:
@@ -203,19 +220,27 @@ class Perception:
         """(N, 1) gimbal pitch, rad (gimbal mode)."""
         return self.sim.qpos[:, self.sim.index.gimbal_qpos].unsqueeze(-1)
 
-    def aim(self, ball_pos_w: torch.Tensor, active: torch.Tensor, ctrl: torch.Tensor) -> None:
-        """Gimbal mode: write the oracle aim into the gimbal's servo target column of ``ctrl``."""
+    def aim(self, ball_pos_w: torch.Tensor, active: torch.Tensor, ctrl: torch.Tensor, estimate=None) -> None:
+        """Gimbal mode: write the aim into the gimbal's servo target column of ``ctrl``: the
+        oracle's at the true ball ``ball_pos_w`` (N, 3) while ``active`` (N,), or the tracker's at
+        ``estimate`` (an ``estimator.BallEstimate`` of the gimbal camera's own depth)."""
         if self.mode != "gimbal":
             return
         sim = self.sim
-        ctrl[:, self._gimbal_ctrl] = gimbal_target(sim.xpos[:, self._torso], sim.xquat[:, self._torso],
-                                                   ball_pos_w, active, self.sim_cfg, self._mount_t)
+        torso_pos, torso_quat = sim.xpos[:, self._torso], sim.xquat[:, self._torso]
+        if self.tracker is not None:
+            pitch = self.tracker.command(torso_pos, torso_quat, estimate.pos_w, estimate.vel_w, estimate.valid)
+        else:
+            pitch = gimbal_target(torso_pos, torso_quat, ball_pos_w, active, self.sim_cfg, self._mount_t)
+        ctrl[:, self._gimbal_ctrl] = pitch
 
     def update(self, reset: torch.Tensor, in_flight: torch.Tensor, advance: bool = True) -> None:
         """After the step's state is final: render, corrupt (training), normalise, push the frame.
         Worlds in ``reset`` start a new episode: new clutter, every stacked frame this one.
         ``advance=False``: a second pass in the same control step, after an auto-reset, that
         only refreshes the ``reset`` worlds."""
+        if self.tracker is not None:
+            self.tracker.reset(reset)
         if not self.uses_camera:
             self.visible.copy_(in_flight)
             return

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from pacman_rl.config import Config, load_config
-from pacman_rl.contract import PROPRIO_TERMS, check_policy, load_policy
+from pacman_rl.contract import PROPRIO_TERMS, check_policy, load_policy, trained_with
 from pacman_rl.envs.dodge import TRIAL_STEPS
 from pacman_rl.envs.launcher import Throws, seeded_throws
 from pacman_rl.estimator import check_reads_ball
@@ -85,13 +85,15 @@ class Result:
 
 BALL_SOURCES = ("truth", "estimator")
 """``env.ball_source`` values: the simulator's ground truth, or the estimate from the head camera."""
+GIMBAL_AIMS = ("oracle", "tracker")
+"""``env.gimbal_aim`` values: the true ball, or the estimate from the gimbal camera's own depth."""
 
 
 class PolicyAdapter:
     """Maps the env's actor observation to actions: statue, zero, or a TorchScript export."""
 
     def __init__(self, spec: str, perception: str | None = None, barrier_filter: bool = False,
-                 ball_source: str = "truth"):
+                 ball_source: str | None = None, gimbal_aim: str | None = None):
         self.spec = spec
         self.module = None
         self.meta: dict = {}
@@ -99,6 +101,15 @@ class PolicyAdapter:
             self.module, self.meta = load_policy(spec)
         self.perception = perception or self.meta.get("perception", "state")
         self.barrier_filter = barrier_filter
+        ball_source = ball_source or trained_with(self.meta, "ball_source", "truth")  # default: as trained
+        gimbal_aim = gimbal_aim or (trained_with(self.meta, "gimbal_aim", "oracle") if self.perception == "gimbal"
+                                    else "oracle")
+        if gimbal_aim not in GIMBAL_AIMS:
+            raise ValueError(f"gimbal aim {gimbal_aim!r}: expected one of {', '.join(GIMBAL_AIMS)}")
+        if gimbal_aim == "tracker" and self.perception != "gimbal":
+            raise ValueError(f"--gimbal-aim tracker points a gimbal: this {self.perception} policy has none")
+        self.gimbal_aim = gimbal_aim
+        """What points the gimbal (``env.gimbal_aim``; ``oracle`` for the other perceptions)."""
         if ball_source not in BALL_SOURCES:
             raise ValueError(f"ball source {ball_source!r}: expected one of {', '.join(BALL_SOURCES)}")
         check_reads_ball(self.perception, ball_source, barrier_filter, "--barrier-filter")
@@ -127,7 +138,7 @@ def eval_config(policy: PolicyAdapter, num_envs: int, device: str, seed: int, ov
     return load_config("base.yaml", [
         f"device={device}", f"seed={seed}", f"env.num_envs={num_envs}", f"env.perception={policy.perception}",
         f"env.barrier={'joint_cbf_filter' if policy.barrier_filter else 'none'}",
-        f"env.ball_source={policy.ball_source}",
+        f"env.ball_source={policy.ball_source}", f"env.gimbal_aim={policy.gimbal_aim}",
         "env.reset_joint_noise=0.0", "env.reset_yaw=false", "env.throws.standing_fraction=0.0",
         "env.camera.randomize=false", "env.randomization.enabled=false", "env.reference_init=0.0",
         "env.home.fraction=0.0", "env.handover.fraction=0.0", "env.episode_length_s=30.0", *overrides,
@@ -306,9 +317,11 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
 def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str = "reset", device: str = "auto",
              num_envs: int | None = None, out: str | None = None, perception: str | None = None,
              barrier_filter: bool = False, walk_policy: str | None = None, rounds: int = 12,
-             record: str | None = None, record_throws: int = 4, ball_source: str = "truth",
-             handover: str = "throw") -> Result:
-    policy = PolicyAdapter(policy_spec, perception, barrier_filter, ball_source)
+             record: str | None = None, record_throws: int = 4, ball_source: str | None = None,
+             handover: str = "throw", gimbal_aim: str | None = None) -> Result:
+    """One policy on ``throws_n`` seeded throws; ``ball_source`` and ``gimbal_aim`` default to
+    what the policy was trained with (``policy.json``), else truth and the oracle."""
+    policy = PolicyAdapter(policy_spec, perception, barrier_filter, ball_source, gimbal_aim)
     throws = seeded_throws(throws_n, seed)
     if regime == "deployment":
         if walk_policy is None:
@@ -335,7 +348,8 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
         payload = {"policy": policy_spec, "regime": regime, "perception": policy.perception,
-                   "barrier_filter": barrier_filter, "ball_source": ball_source,
+                   "barrier_filter": barrier_filter, "ball_source": policy.ball_source,
+                   "gimbal_aim": policy.gimbal_aim if policy.perception == "gimbal" else None,
                    **({"handover": handover, "walk_policy": walk_policy} if regime == "deployment" else {}),
                    "hits": result.hits,
                    "falls": result.falls, "summary": result.summary()}
@@ -352,18 +366,48 @@ PAPER = {  # SPEC §10, success % (fall % was 0 everywhere)
     ("reset", "gimbal"): (96, 95, 91, 97), ("deployment", "state"): (96, 93, 95, 98),
     ("deployment", "fixed_camera"): (86, 89, 76, 90), ("deployment", "gimbal"): (92, 94, 90, 95),
 }
-BARRIER_COLUMNS = ("none", "link_cbf", "joint_cbf", "joint_cbf_filter")
+BARRIER_COLUMNS = ("none", "link_cbf", "joint_cbf", "joint_cbf_filter", "joint_cbf_filter_estimate")
+"""The grid's columns: each barrier mode, and the +filter twice: with the true ball and with the
+estimate from the head camera (as the robot would run it)."""
+COLUMN_LABELS = {"joint_cbf_filter": "+filter", "joint_cbf_filter_estimate": "+filter (estimate)"}
+PAPER_COLUMN = {"none": 0, "link_cbf": 1, "joint_cbf": 2, "joint_cbf_filter": 3, "joint_cbf_filter_estimate": 3}
+"""Column → the paper's value it is compared with (both +filter columns with the paper's +filter)."""
 PERCEPTIONS = ("state", "fixed_camera", "gimbal")
+ROWS = {"state": "state", "state_estimated": "state", "fixed_camera": "fixed_camera", "gimbal": "gimbal",
+        "gimbal_tracker": "gimbal"}
+"""The grid's rows → their perception: the paper's three, and the cells that need nothing the robot
+lacks: a state cell trained on the estimate (``env.ball_source=estimator``) and a gimbal cell aimed
+by the tracker (``env.gimbal_aim=tracker``), each compared with the paper's row of its perception."""
+ROW_LABELS = {"state_estimated": "state (estimated)", "gimbal_tracker": "gimbal (tracker)"}
+
+
+def cell_row(perception: str, ball_source: str = "truth", gimbal_aim: str = "oracle") -> str:
+    """The grid row of a cell trained with ``perception``, ``ball_source`` and ``gimbal_aim``."""
+    if perception == "state" and ball_source == "estimator":
+        return "state_estimated"
+    if perception == "gimbal" and gimbal_aim == "tracker":
+        return "gimbal_tracker"
+    return perception
+
+
+def grid_column(barrier: str, ball_source: str = "truth") -> str:
+    """The grid column of a row of results: its barrier mode, the +filter split by its ball."""
+    return "joint_cbf_filter_estimate" if barrier == "joint_cbf_filter" and ball_source == "estimator" else barrier
 
 
 def find_cells(runs_dir: str | Path) -> dict[tuple[str, str], Path]:
-    """Latest export of every (barrier, perception) training cell under ``runs_dir``."""
+    """Latest export of every (barrier, row) training cell under ``runs_dir`` (row: ``cell_row`` of
+    the perception, ball source and gimbal aim its ``policy.json`` records)."""
     cells: dict[tuple[str, str], tuple[float, Path]] = {}
     for meta_path in Path(runs_dir).rglob("export/policy.json"):
         meta = json.loads(meta_path.read_text())
-        key = (meta.get("barrier", "none"), meta.get("perception", "state"))
+        perception = meta.get("perception", "state")
+        if perception not in PERCEPTIONS:
+            continue
+        key = (meta.get("barrier", "none"), cell_row(perception, trained_with(meta, "ball_source", "truth"),
+                                                     trained_with(meta, "gimbal_aim", "oracle")))
         mtime = meta_path.stat().st_mtime
-        if key[1] in PERCEPTIONS and (key not in cells or mtime > cells[key][0]):
+        if key not in cells or mtime > cells[key][0]:
             cells[key] = (mtime, meta_path.with_name("policy.pt"))
     if not cells:
         raise FileNotFoundError(f"no exported policies (export/policy.json) under {runs_dir}")
@@ -384,8 +428,11 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
 
     The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml).
     ``jobs`` > 1 evaluates that many entries at once in worker processes (same rows, same order).
-    ``ball_source`` applies to the entries that read the ball (state cells, +filter entries); the
-    camera cells without the filter read no ball and run as they are (each row records its source).
+    Each cell runs as it was trained (its ball source, its gimbal aim); ``ball_source`` applies to
+    the entries of the cells trained on the truth that read the ball (state cells, +filter
+    entries); the camera cells without the filter read no ball and run as they are (each row
+    records its source). A joint_cbf cell's +filter runs twice, with the true ball and with the
+    estimate (``joint_cbf_filter_estimate``), unless both read the estimate anyway.
     The input is checked before anything runs, and ``out`` is written only once every row is in,
     so a grid that fails leaves nothing behind. ``handover``: the deployment regime's
     (``switch.HANDOVERS``), recorded in every deployment row."""
@@ -399,13 +446,19 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
                                 "or evaluate the reset regime only (--regime reset)")
     throws = seeded_throws(throws_n, seed)
     entries = []
-    for (barrier, perception), path in sorted(cells.items()):
-        variants = [(barrier, False)] + ([("joint_cbf_filter", True)] if barrier == "joint_cbf" else [])
-        for column, use_filter in variants:
+    for (barrier, row), path in sorted(cells.items()):
+        perception = ROWS[row]
+        own = "estimator" if row == "state_estimated" else ball_source  # what the cell's ball reads
+        variants = [(barrier, False, own if perception == "state" else "truth")]
+        if barrier == "joint_cbf":
+            variants.append(("joint_cbf_filter", True, own))
+            if own != "estimator":  # the +filter as the robot would run it: on the estimate
+                variants.append(("joint_cbf_filter", True, "estimator"))
+        for column, use_filter, source in variants:
             for regime in regimes:
-                source = ball_source if (perception == "state" or use_filter) else "truth"
-                entries.append(dict(regime=regime, perception=perception, barrier=column, policy=str(path),
-                                    use_filter=use_filter, ball_source=source))
+                entries.append(dict(regime=regime, perception=perception, row=row, barrier=column, policy=str(path),
+                                    use_filter=use_filter, ball_source=source,
+                                    gimbal_aim="tracker" if row == "gimbal_tracker" else "oracle"))
     for i, entry in enumerate(entries):
         entry["label"] = f"grid entry {i + 1}/{len(entries)}"
     run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
@@ -439,16 +492,20 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
     """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
     print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry['perception']} {entry['barrier']} ...",
           flush=True)
-    policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"], entry.get("ball_source", "truth"))
+    policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"], entry.get("ball_source", "truth"),
+                           entry.get("gimbal_aim", "oracle"))
     if entry["regime"] == "deployment":
         res = run_deployment_regime(policy, PolicyAdapter(walk_path, "none"), deployment_worlds(len(throws), rounds),
                                     rounds, device, seed, handover=handover)
     else:
         res = run_reset_regime(policy, throws, device, num_envs, seed)
     lo, hi = wilson_interval(res.successes, res.n)
-    print(f"{entry['regime']:10s} {entry['perception']:12s} {entry['barrier']:16s} {res.summary()}", flush=True)
-    return dict(regime=entry["regime"], perception=entry["perception"], barrier=entry["barrier"],
-                policy=entry["policy"], ball_source=policy.ball_source, successes=res.successes, throws=res.n,
+    row = entry.get("row", entry["perception"])
+    print(f"{entry['regime']:10s} {row:15s} {grid_column(entry['barrier'], policy.ball_source):25s} "
+          f"{res.summary()}", flush=True)
+    return dict(regime=entry["regime"], perception=entry["perception"], row=row, barrier=entry["barrier"],
+                policy=entry["policy"], ball_source=policy.ball_source, gimbal_aim=policy.gimbal_aim,
+                successes=res.successes, throws=res.n,
                 falls=sum(res.falls),
                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
                 fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0),
@@ -464,28 +521,51 @@ def _write_csv(rows: list[dict], path: Path) -> None:
         writer.writerows(rows)
 
 
+def _row_label(row: str) -> str:
+    return ROW_LABELS.get(row, row)
+
+
 def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
-    """The paper's table layout: ours (95 % interval) | paper | difference, per cell."""
-    by = {(r["regime"], r["perception"], r["barrier"]): r for r in rows}
-    estimated = sorted({f"{r['perception']}/{r['barrier']}" for r in rows if r.get("ball_source") == "estimator"})
-    source = (f" The ball of {', '.join(estimated)} is the head camera's estimate (--ball-source estimator), "
+    """The paper's table layout: ours (95 % interval) | paper | difference, per cell; the rows of
+    the estimated state cell and the tracker-aimed gimbal cell (where measured) beside the paper's
+    row of their perception, the +filter on the estimate beside the +filter on the truth."""
+    by = {(r["regime"], r.get("row", r["perception"]), grid_column(r["barrier"], r.get("ball_source", "truth"))): r
+          for r in rows}
+    estimated = sorted({f"{_row_label(r.get('row', r['perception']))}/{r['barrier']}" for r in rows
+                        if r.get("ball_source") == "estimator"})
+    source = (f" The ball of {', '.join(estimated)} is the head camera's estimate (estimator.py), "
               "not the truth." if estimated else "")
+    extra = sorted({(r["regime"], r["row"]) for r in rows if r.get("row") in ROW_LABELS},
+                   key=lambda k: (k[0] != "reset", k[1]))
     lines = [f"Success % over {throws_n} seeded throws (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ)."
-             + source, "", "| regime | perception | " + " | ".join(BARRIER_COLUMNS) + " |",
-             "|---|---|" + "---|" * len(BARRIER_COLUMNS)]
-    for (regime, perception), paper in PAPER.items():
+             + source, "", "| regime | perception | " + " | ".join(COLUMN_LABELS.get(c, c) for c in BARRIER_COLUMNS)
+             + " |", "|---|---|" + "---|" * len(BARRIER_COLUMNS)]
+    table = list(PAPER)
+    for regime, row in extra:  # after the paper's row of its perception
+        at = table.index((regime, ROWS[row])) + 1
+        while at < len(table) and table[at][0] == regime and table[at][1] in ROW_LABELS:
+            at += 1
+        table.insert(at, (regime, row))
+    for regime, row in table:
+        paper = PAPER[(regime, ROWS[row])]
         cells = []
-        for column, ref in zip(BARRIER_COLUMNS, paper):
-            r = by.get((regime, perception, column))
+        for column in BARRIER_COLUMNS:
+            ref = paper[PAPER_COLUMN[column]]
+            r = by.get((regime, row, column))
             if r is None:
                 cells.append(f"— / {ref}")
             else:
                 cells.append(f"{r['success_pct']:.0f} [{r['ci_low']:.0f}, {r['ci_high']:.0f}] / {ref} "
                              f"({round(r['success_pct']) - ref:+d})")  # Δ of the shown figures
-        lines.append(f"| {regime} | {perception} | " + " | ".join(cells) + " |")
+        lines.append(f"| {regime} | {_row_label(row)} | " + " | ".join(cells) + " |")
+    if extra:
+        lines += ["", "state (estimated): a state cell trained on the estimate (env.ball_source=estimator), run on "
+                  "it; gimbal (tracker): a gimbal cell whose gimbal the tracker aims from its own camera's estimate "
+                  "(env.gimbal_aim=tracker); each is compared with the paper's row of its perception."]
     falls = [r for r in rows if r["falls"]]
+    name = lambda r: f"{_row_label(r.get('row', r['perception']))}/{r['barrier']}"  # noqa: E731
     lines += ["", f"Falls: {sum(r['falls'] for r in rows)} over all cells"
-              + (" (" + ", ".join(f"{r['regime']} {r['perception']}/{r['barrier']}: {r['falls']}" for r in falls) + ")"
+              + (" (" + ", ".join(f"{r['regime']} {name(r)}: {r['falls']}" for r in falls) + ")"
                  if falls else "")]
     deployed = [r for r in rows if r["regime"] == "deployment"]
     handovers = sorted({r.get("handover") for r in deployed if r.get("handover")})
@@ -495,31 +575,35 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
                   "station: the dodge policy stands at the station before the throw)."]
     if deployed:
         lines += ["", "Recovery falls (deployment, outside the trial windows, under the walk policy or the "
-                  "blend): " + ", ".join(f"{r['perception']}/{r['barrier']}: {r.get('recovery_falls', 0)}"
-                                         for r in deployed)]
+                  "blend): " + ", ".join(f"{name(r)}: {r.get('recovery_falls', 0)}" for r in deployed)]
     return "\n".join(lines) + "\n"
 
 
 def plot_success_vs_observability(rows: list[dict], path: Path) -> None:
-    """Success per barrier mode across state / gimbal / fixed camera (deployment where measured, else reset)."""
+    """Success per column across the rows, by observability: state oracle, state (estimated), gimbal,
+    gimbal (tracker), fixed camera (deployment where measured, else reset; rows not measured are left out)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    order = ("state", "gimbal", "fixed_camera")
+    labels = {"state": "state oracle", "state_estimated": "state (estimated)", "gimbal": "gimbal",
+              "gimbal_tracker": "gimbal (tracker)", "fixed_camera": "fixed camera"}
+    present = {r.get("row", r["perception"]) for r in rows}
+    order = [k for k in labels if k in present or k in PERCEPTIONS]
     regime = "deployment" if any(r["regime"] == "deployment" for r in rows) else "reset"
-    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
+    fig, ax = plt.subplots(figsize=(5.5, 3.5), dpi=120)
     for k, column in enumerate(BARRIER_COLUMNS):
         pts = [(i, r) for i, p in enumerate(order) for r in rows
-               if r["regime"] == regime and r["perception"] == p and r["barrier"] == column]
+               if r["regime"] == regime and r.get("row", r["perception"]) == p
+               and grid_column(r["barrier"], r.get("ball_source", "truth")) == column]
         if not pts:
             continue
-        xs = [i + 0.04 * (k - 1.5) for i, _ in pts]  # side by side, so equal values stay visible
+        xs = [i + 0.04 * (k - 2) for i, _ in pts]  # side by side, so equal values stay visible
         ys = [r["success_pct"] for _, r in pts]
         err = [[r["success_pct"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_pct"] for _, r in pts]]
-        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=column)
-    ax.set_xticks(range(len(order)), ["state oracle", "gimbal", "fixed camera"])
+        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=COLUMN_LABELS.get(column, column))
+    ax.set_xticks(range(len(order)), [labels[k] for k in order], fontsize=7)
     ax.set_ylabel(f"{regime} success %")
     ax.set_xlabel("observability →  less")
     ax.set_ylim(0, 100)

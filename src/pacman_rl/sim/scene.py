@@ -172,6 +172,8 @@ class SceneIndex:
     gimbal_qpos: int | None
     joint_range: np.ndarray
     """(29, 2) joint limits, rad."""
+    gimbal_qvel: int | None = None
+    """qvel address of the gimbal's pitch joint (None: no gimbal)."""
 
     @staticmethod
     def from_model(m: mujoco.MjModel) -> SceneIndex:
@@ -212,6 +214,7 @@ class SceneIndex:
             camera=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, HEAD_CAMERA),
             gimbal_qpos=int(m.jnt_qposadr[gimbal_j]) if gimbal_j >= 0 else None,
             joint_range=np.array([m.jnt_range[j] for j in joints]),
+            gimbal_qvel=int(m.jnt_dofadr[gimbal_j]) if gimbal_j >= 0 else None,
         )
 
 
