@@ -256,8 +256,11 @@ class TrackerCfg:
     mount's 20°) at ``max_rate``, so the next throw starts there; 0 returns at once."""
     min_closing_speed: float = 1.0
     """A valid track is followed only while the ball closes on the camera faster than this, m/s
-    (a thrown ball at 4–15 m/s): a ball lying or rolling in view, or one that has passed the
-    robot, leaves the gimbal at its nominal pitch."""
+    (a thrown ball at 4–15 m/s): one that has passed the robot or bounced off it is let go."""
+    min_height: float = 0.25
+    """… and only while its centre is this high above the floor (``env.estimator.floor_height``),
+    m: a ball lying or rolling on the floor (radius ≤ 0.125 m, the estimate's height a few cm off)
+    is not a throw. With both gates the gimbal is back at its nominal pitch between throws."""
 
 
 @dataclass
@@ -946,6 +949,7 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.tracker.lead_time", env.tracker.lead_time >= 0, "must be ≥ 0 (0: aim at the estimate itself)"),
         ("env.tracker.hold_time", env.tracker.hold_time >= 0, "must be ≥ 0 (0: return to nominal at once)"),
         ("env.tracker.min_closing_speed", env.tracker.min_closing_speed >= 0, "must be ≥ 0"),
+        ("env.tracker.min_height", env.tracker.min_height >= 0, "must be ≥ 0"),
         ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
         ("env.handover.fraction", 0 <= env.handover.fraction <= 1, unit),
         ("env.handover.fraction", env.handover.fraction == 0 or bool(env.handover.walk_policy),

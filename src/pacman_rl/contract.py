@@ -143,10 +143,11 @@ class GimbalTracker:
     training env (``envs/perception.py``) and the deploy MuJoCo robot (``deploy/mujoco_backend.py``)
     both call it.
 
-    - A valid track that closes on the camera faster than ``min_closing_speed`` is followed: the
-      target is ``gimbal_target`` of the estimate led by ``lead_time`` (within ± gimbal_range).
-    - Without one (no track yet, a lost track, a ball at rest or moving away) the last command is
-      held for ``hold_time``, then the target is the nominal pitch 0.
+    - A valid track whose ball closes on the camera faster than ``min_closing_speed`` and flies
+      ``min_height`` above the floor is followed: the target is ``gimbal_target`` of the estimate
+      led by ``lead_time`` (within ± gimbal_range).
+    - Without one (no track yet, a lost track, a ball on the floor or moving away) the last
+      command is held for ``hold_time``, then the target is the nominal pitch 0.
     - The command moves toward its target by at most ``max_rate`` · dt per step.
     - ``reset`` puts worlds at the nominal pitch with no track (an episode's start), and the rule
       brings every gimbal back to nominal between throws, so each throw starts there.
@@ -155,10 +156,12 @@ class GimbalTracker:
     captured CUDA step)."""
 
     def __init__(self, num: int, dt: float, sim_cfg: SimCfg, cfg: TrackerCfg | None = None, device="cpu",
-                 dtype=torch.float32):
+                 dtype=torch.float32, floor_height: float = 0.0):
         self.cfg = cfg or TrackerCfg()
         self.sim_cfg = sim_cfg
         self.dt = dt
+        self.floor_height = floor_height
+        """The floor's height in the estimate's world frame, m (``EstimatorCfg.floor_height``)."""
         self.pitch = torch.zeros(num, device=device, dtype=dtype)
         """(N,) the last pitch command, rad about the mount (0: nominal)."""
         self.lost_time = torch.full((num,), math.inf, device=device, dtype=dtype)
@@ -185,11 +188,12 @@ class GimbalTracker:
         rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
         rel = ball_pos_w - (torso_pos_w + rot @ self.mount_t)  # (N, 3) mount → ball
         closing = -(rel * ball_vel_w).sum(-1) / rel.norm(dim=-1).clamp_min(1e-6)
-        follow = valid & (closing > c.min_closing_speed)
+        follow = valid & (closing > c.min_closing_speed) & (ball_pos_w[:, 2] > self.floor_height + c.min_height)
         want = gimbal_target(torso_pos_w, torso_quat_w, ball_pos_w + c.lead_time * ball_vel_w, follow,
                              self.sim_cfg, self.mount_t)  # 0 where not followed
         lost = torch.where(follow, torch.zeros_like(self.lost_time), self.lost_time + self.dt)
-        want = torch.where(~follow & (lost <= c.hold_time), self.pitch, want)
+        held = lost < c.hold_time + 0.5 * self.dt  # whole steps, whatever the float type's round-off
+        want = torch.where(~follow & held, self.pitch, want)
         pitch = (self.pitch + (want - self.pitch).clamp(-self._step, self._step)).clamp(-self._limit, self._limit)
         self.pitch.copy_(pitch)
         self.lost_time.copy_(lost)

@@ -86,7 +86,8 @@ class MujocoBackend(RobotBackend):
             self.tracker_estimator = BallEstimator(1, CameraModel(self.width, self.height, fovy), self.control_dt,
                                                    estimator_cfg, dtype=torch.float64)
             """The estimate the tracker aims at: this camera's depth and ball mask, its pose the simulator's."""
-            self.tracker = GimbalTracker(1, self.control_dt, self.cfg, tracker_cfg, dtype=torch.float64)
+            self.tracker = GimbalTracker(1, self.control_dt, self.cfg, tracker_cfg, dtype=torch.float64,
+                                         floor_height=self.tracker_estimator.cfg.floor_height)
         self.reset()
 
     # ------------------------------------------------------------------ robot

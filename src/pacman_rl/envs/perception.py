@@ -207,7 +207,8 @@ class Perception:
         self.tracker: GimbalTracker | None = None
         """The tracker's aim (``env.gimbal_aim=tracker``)."""
         if self.mode == "gimbal" and self.aim_mode == "tracker":
-            self.tracker = GimbalTracker(n, sim.control_dt, sim_cfg, cfg.tracker, sim.torch_device)
+            self.tracker = GimbalTracker(n, sim.control_dt, sim_cfg, cfg.tracker, sim.torch_device,
+                                         floor_height=cfg.estimator.floor_height)
 
     @property
     def dim(self) -> int:
