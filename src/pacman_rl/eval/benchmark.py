@@ -490,8 +490,8 @@ def _grid_worker_init(jobs: int) -> None:
 def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: int | None, rounds: int,
                 walk_path: str | None, handover: str = "throw") -> dict:
     """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
-    print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry['perception']} {entry['barrier']} ...",
-          flush=True)
+    print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry.get('row', entry['perception'])} "
+          f"{grid_column(entry['barrier'], entry.get('ball_source', 'truth'))} ...", flush=True)
     policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"], entry.get("ball_source", "truth"),
                            entry.get("gimbal_aim", "oracle"))
     if entry["regime"] == "deployment":
@@ -532,7 +532,8 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
     by = {(r["regime"], r.get("row", r["perception"]), grid_column(r["barrier"], r.get("ball_source", "truth"))): r
           for r in rows}
     estimated = sorted({f"{_row_label(r.get('row', r['perception']))}/{r['barrier']}" for r in rows
-                        if r.get("ball_source") == "estimator"})
+                        if r.get("ball_source") == "estimator" and r.get("row") != "state_estimated"
+                        and grid_column(r["barrier"], "estimator") != "joint_cbf_filter_estimate"})  # not evident
     source = (f" The ball of {', '.join(estimated)} is the head camera's estimate (estimator.py), "
               "not the truth." if estimated else "")
     extra = sorted({(r["regime"], r["row"]) for r in rows if r.get("row") in ROW_LABELS},
@@ -601,7 +602,9 @@ def plot_success_vs_observability(rows: list[dict], path: Path) -> None:
             continue
         xs = [i + 0.04 * (k - 2) for i, _ in pts]  # side by side, so equal values stay visible
         ys = [r["success_pct"] for _, r in pts]
-        err = [[r["success_pct"] - r["ci_low"] for _, r in pts], [r["ci_high"] - r["success_pct"] for _, r in pts]]
+        # (clamped: the Wilson bound of 100 % can round to a hair below it)
+        err = [[max(0.0, r["success_pct"] - r["ci_low"]) for _, r in pts],
+               [max(0.0, r["ci_high"] - r["success_pct"]) for _, r in pts]]
         ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=COLUMN_LABELS.get(column, column))
     ax.set_xticks(range(len(order)), [labels[k] for k in order], fontsize=7)
     ax.set_ylabel(f"{regime} success %")
