@@ -13,8 +13,9 @@
 # that line with the package found in DIR instead of ./src, e.g. an older checkout for a
 # before/after comparison; `from=FILE` is the resume file a new run starts from, e.g. a published
 # cell to fine-tune). Each run goes on from runs/gpu/NAME/latest.pt where an earlier call on this
-# machine left one, else from its `from=` file, else from policies/NAME/resume.pt where the
-# repository has one. Unpack the results here with scripts/unpack_gpu.sh.
+# machine left one, else from policies/NAME/resume.pt where the repository has one (a run published
+# under its own name goes on from there), else from its `from=` file. Unpack the results here with
+# scripts/unpack_gpu.sh.
 #
 # Short calls: a lent machine can be taken back mid-call, and then nothing of that call comes
 # back, so each call trains a few minutes and the next call on the warm machine goes on from
@@ -66,8 +67,8 @@ for n in "${names[@]}"; do
   d=$runs/$n; mkdir -p "$d"
   resume=()
   if [[ -f $d/latest.pt ]]; then resume=(--resume "$d/latest.pt")
-  elif [[ -n ${from[$n]} ]]; then resume=(--resume "${from[$n]}")
-  elif [[ -f policies/$n/resume.pt ]]; then resume=(--resume "policies/$n/resume.pt"); fi
+  elif [[ -f policies/$n/resume.pt ]]; then resume=(--resume "policies/$n/resume.pt")
+  elif [[ -n ${from[$n]} ]]; then resume=(--resume "${from[$n]}"); fi
   [[ -f $d/train.log ]] && echo "---- call at $(date -u +%H:%M:%S) UTC" >> "$d/train.log"
   lines_before[$n]=0; [[ -f $d/train.log ]] && lines_before[$n]=$(wc -l < "$d/train.log")
   echo "start $n: ${cfg[$n]} ${resume[*]:-from scratch}${sets[$n]} (package from ${src[$n]})"

@@ -106,3 +106,23 @@ def test_module_entry_runs_the_console_scripts():
     assert ok.returncode == 0 and "usage: pacman-eval" in ok.stdout
     bad = subprocess.run([sys.executable, "-m", "pacman_rl", "fly"], capture_output=True, text=True)
     assert bad.returncode != 0 and "usage: python -m pacman_rl {train|eval|play}" in bad.stderr
+
+
+def test_every_gpu_plan_line_loads():
+    """Each run of ``scripts/plans/*.txt`` (NAME CONFIG [KEY=VALUE ...] [from=FILE] [src=DIR]) names a
+    config that loads with its overrides, and its ``from=`` resume file is in the repository."""
+    from pacman_rl import PROJECT_ROOT
+
+    runs = 0
+    for plan in sorted((PROJECT_ROOT / "scripts" / "plans").glob("*.txt")):
+        for line in plan.read_text().splitlines():
+            if not line.strip() or line.startswith("#"):
+                continue
+            _name, config, *rest = line.split()
+            sets = [kv for kv in rest if not kv.startswith(("from=", "src="))]
+            load_config(config, sets)
+            for kv in rest:
+                if kv.startswith("from="):
+                    assert (PROJECT_ROOT / kv.removeprefix("from=")).is_file(), f"{plan.name}: {kv}"
+            runs += 1
+    assert runs >= 10

@@ -12,10 +12,12 @@ cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA de
 
 
 @cuda
-@pytest.mark.parametrize("perception", ["state", "fixed_camera", "gimbal"])
-def test_graph_step_matches_eager(perception):
+@pytest.mark.parametrize("perception, extra", [("state", ()), ("fixed_camera", ()), ("gimbal", ()),
+                                               ("state", ("env.ball_source=estimator",)),  # its own noise stream
+                                               ("gimbal", ("env.gimbal_aim=tracker",))])
+def test_graph_step_matches_eager(perception, extra):
     cfg = load_config("base.yaml", ["device=cuda", "env.num_envs=64", f"env.perception={perception}",
-                                    "env.throws.interval=[0.1,0.3]", "env.camera.randomize=false"])
+                                    "env.throws.interval=[0.1,0.3]", "env.camera.randomize=false", *extra])
     graph, eager = DodgeEnv(cfg, cuda_graph=True), DodgeEnv(cfg, cuda_graph=False)
     gen = torch.Generator(device="cuda").manual_seed(0)
     launched = 0
