@@ -2,9 +2,9 @@
 and the estimate that aims a tracker gimbal (``env.gimbal_aim=tracker``).
 
 Owns the choice between the simulator's ground truth and the estimate of ``estimator.py``
-computed in the batched env as the robot would compute it (built where either reads it): the head camera rendered at
-``env.estimator.supersample`` × (16 × 9) with one ray per pixel (its own MuJoCo-Warp render
-context, independent of the policy's camera), the ball mask, the training's depth noise
+computed in the batched env as the robot would compute it (built where either reads it): the
+head camera rendered at ``env.estimator.supersample`` × (16 × 9) with one ray per pixel (its own
+MuJoCo-Warp render context, independent of the policy's camera), the ball mask, the training's depth noise
 (``randomize_depth`` with the knobs of ``env.camera``, on its own random stream so the truth and
 the estimator runs of one seed see the same throws), the camera's pose from the simulator, and
 one ``BallEstimator`` over all worlds. In a gimbal scene the head camera is the gimbal's, so the
