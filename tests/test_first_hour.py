@@ -341,11 +341,11 @@ SMALL = ["train.actor_hidden_dims=[16]", "train.critic_hidden_dims=[16]", "train
 
 def test_sac_on_a_cpu_is_cpu_sized_and_says_its_phases(tmp_path, capsys, monkeypatch):
     """SAC where nothing sized it, on a CPU: it takes the CPU sizes and says so, announces its
-    warm-up and when updates begin, and its console lines fit 80 columns; GPU-sized settings a
-    user chose on a CPU draw a suggestion instead."""
+    warm-up and when updates begin, and its console lines fit an 80-column terminal (a log file
+    keeps them whole); GPU-sized settings a user chose on a CPU draw a suggestion instead."""
     from pacman_rl.rl.learners import cpu_sizing_hint
 
-    monkeypatch.delenv("COLUMNS", raising=False)
+    monkeypatch.setenv("COLUMNS", "80")
     run = tmp_path / "run"
     train("link_cbf_state.yaml", ["train.algorithm=sac", "env.num_envs=8", "train.sac.num_steps_per_env=2",
                                   "train.sac.num_warmup_transitions=32", "train.max_iterations=3", *SMALL],
@@ -554,3 +554,15 @@ def test_the_grid_shows_what_was_asked_and_breaks_lines_at_missing_cells(tmp_pat
                         lambda self, x, y, **kw: drawn.append(list(y)) or errorbar(self, x, y, **kw))
     plot_success_vs_observability(rows, tmp_path / "plot.png")
     assert len(drawn) == 1 and drawn[0][0] == 50.0 and math.isnan(drawn[0][1]) and drawn[0][2] == 50.0
+
+
+def test_a_log_file_keeps_the_whole_console_line(monkeypatch):
+    """Fitted to a terminal's width, but not where the output goes to a file or a pipe (a GPU job's
+    train.log keeps the dodge rates)."""
+    from pacman_rl.rl.console import terminal_width
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    monkeypatch.setattr("sys.stdout.isatty", lambda: False, raising=False)
+    assert terminal_width() >= 1000
+    monkeypatch.setenv("COLUMNS", "80")
+    assert terminal_width() == 80

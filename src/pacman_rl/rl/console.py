@@ -107,7 +107,13 @@ def pct(x: float) -> str:
 
 
 def terminal_width() -> int:
-    """Columns of the terminal (``COLUMNS`` where set); 80 when the output is not a terminal."""
+    """Columns of the terminal (``COLUMNS`` where set). Output to a file or pipe (a log, a GPU job's
+    train.log) is not wrapped by anything: there the whole line is kept."""
+    import os
+    import sys
+
+    if "COLUMNS" not in os.environ and not sys.stdout.isatty():
+        return 10_000
     return shutil.get_terminal_size((80, 24)).columns
 
 
