@@ -352,7 +352,8 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
         payload = {"policy": policy_spec, "regime": regime, "perception": policy.perception,
                    "barrier_filter": barrier_filter, "ball_source": policy.ball_source,
                    "gimbal_aim": policy.gimbal_aim if policy.perception == "gimbal" else None,
-                   **({"handover": handover, "walk_policy": walk_policy} if regime == "deployment" else {}),
+                   **({"handover": handover, "walk_policy": walk_policy,
+                       "recovery_falls": result.extra.get("recovery_falls", 0)} if regime == "deployment" else {}),
                    "hits": result.hits,
                    "falls": result.falls, "summary": result.summary()}
         tmp = out_dir / "result.json.tmp"
