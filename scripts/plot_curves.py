@@ -3,9 +3,11 @@ each iteration, against env steps and against wall-clock minutes, from ``curve.c
 
     python scripts/plot_curves.py policies/link_cbf_state/curve.csv [LABEL=]OTHER/curve.csv ... --out results/x.png
 
-Each argument is a ``curve.csv`` (``pacman-train`` writes one per run directory), optionally
+Each argument is a ``curve.csv`` (``pacman-train`` writes one per run directory) or a published
+cell's ``curve.csv.gz``, optionally
 prefixed with ``LABEL=``; the curves of all arguments share the axes. ``--smooth K`` averages over
-K iterations (resolved-throw weighted) so the rates of small iterations do not dominate.
+K iterations (resolved-throw weighted) so the rates of small iterations do not dominate (default:
+1 % of a run's iterations, at least 10).
 """
 
 from __future__ import annotations
@@ -17,7 +19,11 @@ from pathlib import Path
 
 
 def read_curve(path: Path) -> dict[str, list[float]]:
-    rows = list(csv.DictReader(open(path)))
+    """The columns of a ``curve.csv`` (or a published cell's ``curve.csv.gz``)."""
+    import gzip
+
+    with (gzip.open(path, "rt", newline="") if path.suffix == ".gz" else open(path, newline="")) as f:
+        rows = list(csv.DictReader(f))
     if not rows:
         raise SystemExit(f"error: {path}: no rows")
     return {k: [float(r[k]) if r[k] not in ("", "nan") else math.nan for r in rows] for k in rows[0]}
@@ -40,7 +46,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("curves", nargs="+", help="[LABEL=]path/to/curve.csv")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--smooth", type=int, default=10)
+    ap.add_argument("--smooth", type=int, default=None, help="iterations averaged (default: 1 %% of the run's, ≥ 10)")
     ap.add_argument("--title", default="")
     args = ap.parse_args(argv)
 
@@ -49,7 +55,7 @@ def main(argv=None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=120, sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=80, sharey=True)  # 800 x 288 px: small in the repo
     for spec in args.curves:
         label, _, path = spec.rpartition("=")
         path = Path(path)
@@ -58,7 +64,8 @@ def main(argv=None) -> None:
         x_steps = [s / 1e6 for s in c["env_steps"]]
         x_min = [s / 60 for s in c["wall_seconds"]]
         for key, style in (("success_rate", "-"), ("throw_hit_rate", "--"), ("throw_fall_rate", ":")):
-            y = [100 * v for v in smoothed(c[key], c["throws_resolved"], args.smooth)]
+            k = args.smooth or max(10, len(x_steps) // 100)
+            y = [100 * v for v in smoothed(c[key], c["throws_resolved"], k)]
             name = key.replace("throw_", "").replace("_rate", "")
             for ax, x in zip(axes, (x_steps, x_min)):
                 line = ax.plot(x, y, style, label=f"{label}: {name}")

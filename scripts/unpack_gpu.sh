@@ -5,7 +5,9 @@
 #
 # Every NAME.tgz (and NAME_snapshots.tgz) of FILES_DIR is extracted into runs/gpu_back/NAME/. Each
 # NAME given is then published, overwriting in place: DEST/{resume.pt, export/policy.pt,
-# export/policy.json, curve.csv, eval.json}. DEST is policies/DEST where it names a cell (default:
+# export/policy.json, eval.json}, and DEST/curve.csv.gz: the published learning curve with the run's
+# rows of later iterations appended (a run that restarted from the published resume.pt on a fresh
+# machine carries only its own rows), gzipped to stay small. DEST is policies/DEST where it names a cell (default:
 # policies/NAME; e.g. link_cbf_fixedcam_student:link_cbf_fixedcam), or a path where it holds a '/'
 # (e.g. results/gpu_twin/link_cbf_fixedcam_rl). With --if-better a run with an evaluation is only
 # published where it dodged more of the 100 seeded reset throws (fewer falls on a tie) than the
@@ -36,7 +38,25 @@ for arg in "$@"; do
   fi
   mkdir -p "$dest/export"
   cp "$d/export/policy.pt" "$d/export/policy.json" "$dest/export/"
-  for f in resume.pt curve.csv; do [[ -f $d/$f ]] && cp "$d/$f" "$dest/$f"; done
+  [[ -f $d/resume.pt ]] && cp "$d/resume.pt" "$dest/resume.pt"
+  [[ -f $d/curve.csv ]] && python3 - "$dest/curve.csv.gz" "$d/curve.csv" <<'PY'
+import csv, gzip, io, sys
+from pathlib import Path
+published, run = Path(sys.argv[1]), Path(sys.argv[2])
+old = list(csv.DictReader(io.StringIO(gzip.decompress(published.read_bytes()).decode()))) if published.is_file() else []
+new = list(csv.DictReader(open(run, newline="")))
+last = max((int(r["iteration"]) for r in old), default=0)
+rows = old + [r for r in new if int(r["iteration"]) > last]
+fields = list(new[0]) if new else list(old[0])
+out = io.StringIO()
+writer = csv.DictWriter(out, fieldnames=fields, extrasaction="ignore")
+writer.writeheader()
+writer.writerows(rows)
+tmp = published.with_name(published.name + ".tmp")
+tmp.write_bytes(gzip.compress(out.getvalue().encode(), 9, mtime=0))
+tmp.replace(published)
+PY
+  [[ -f $d/curve.csv ]] && python3 scripts/plot_curves.py "$(basename "$dest")=$dest/curve.csv.gz" --out "$dest/curve.png" >/dev/null
   [[ -f $d/eval/result.json ]] && cp "$d/eval/result.json" "$dest/eval.json"
   echo "published $n into $dest ($(du -sh "$dest" | cut -f1)$( [[ -f $d/eval/result.json ]] && echo ", $(score "$d/eval/result.json" | awk '{ print $1 "/100 dodged, " $2 " falls" }')"))"
 done
