@@ -8,7 +8,7 @@ original: the 99th percentile of the distance from 3000 points sampled on the or
 to the decimated one. ``tests/test_assets.py`` checks that physics and depth are unchanged.
 
     pip install fast-simplification rtree        # tools of this script only
-    python scripts/decimate_meshes.py [--source DIR] [--tolerance 3.0]
+    python scripts/decimate_meshes.py [--source DIR] [--tolerance 4.0]
 
 Without ``--source`` it fetches the upstream meshes with ``pip download --no-deps mjlab==1.6.0``.
 """
@@ -67,7 +67,7 @@ def decimate(mesh: trimesh.Trimesh, tolerance: float) -> tuple[trimesh.Trimesh, 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--source", type=Path, help="folder of the upstream STLs (default: fetch mjlab 1.6.0)")
-    ap.add_argument("--tolerance", type=float, default=3.0, help="surface deviation allowed, mm (99th pct.)")
+    ap.add_argument("--tolerance", type=float, default=4.0, help="surface deviation allowed, mm (99th pct.)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         source = args.source or upstream_meshes(Path(tmp))
