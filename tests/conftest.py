@@ -40,3 +40,15 @@ class LinearPolicy(torch.nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(obs @ self.weight.t())
+
+
+class ConstPolicy(torch.nn.Module):
+    """A scriptable stand-in policy that gives the same action, ``value`` on every joint, for
+    every observation (the hand-over tests tell the walk policy's steps from the dodge policy's)."""
+
+    def __init__(self, value: float):
+        super().__init__()
+        self.register_buffer("action", torch.full((29,), value))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.action.expand(obs.shape[0], 29) + 0.0 * obs[:, :1]

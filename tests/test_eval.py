@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from conftest import ConstPolicy
 
 from pacman_rl import cli
 from pacman_rl.config import load_config
@@ -156,16 +157,6 @@ def test_regime_both_needs_the_grid(capsys):
     assert err == "error: --regime both needs --grid; evaluate one policy with --regime reset or deployment"
 
 
-class _Const(torch.nn.Module):
-    """The same action for every observation."""
-
-    def __init__(self, value: float):
-        super().__init__()
-        self.register_buffer("action", torch.full((29,), value))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.action.expand(obs.shape[0], 29) + 0.0 * obs[:, :1]
-
 
 def test_throw_handover_walk_until_the_throw_then_the_dodge_policy_alone(tmp_path):
     """The paper's protocol: the walk policy acts on every step before each throw, the dodge policy
@@ -175,8 +166,8 @@ def test_throw_handover_walk_until_the_throw_then_the_dodge_policy_alone(tmp_pat
 
     for name in ("dodge", "walk"):
         (tmp_path / name).mkdir()
-    _export(_Const(0.05), tmp_path / "dodge")
-    torch.jit.script(_Const(-0.05)).save(str(tmp_path / "walk" / "policy.pt"))
+    _export(ConstPolicy(0.05), tmp_path / "dodge")
+    torch.jit.script(ConstPolicy(-0.05)).save(str(tmp_path / "walk" / "policy.pt"))
     (tmp_path / "walk" / "policy.json").write_text(
         json.dumps(policy_metadata(load_config("walk.yaml"), actor_layout(4, "none"), 384, 0)))
     seen = []

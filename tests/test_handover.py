@@ -8,7 +8,7 @@ import json
 
 import pytest
 import torch
-from conftest import cpu_config
+from conftest import ConstPolicy, cpu_config
 
 from pacman_rl.config import ConfigError, load_config
 from pacman_rl.contract import actor_layout, policy_metadata
@@ -17,21 +17,13 @@ from pacman_rl.envs.dodge import TRIAL_STEPS, DodgeEnv
 WALK_ACTION, POLICY_ACTION = -0.05, 0.05
 
 
-class _Const(torch.nn.Module):
-    def __init__(self, value: float):
-        super().__init__()
-        self.register_buffer("action", torch.full((29,), value))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.action.expand(obs.shape[0], 29) + 0.0 * obs[:, :1]
-
 
 @pytest.fixture(scope="module")
 def walk_export(tmp_path_factory):
     """A walk policy's export (the 384-input layout, perception none) that always gives WALK_ACTION."""
     out = tmp_path_factory.mktemp("walk") / "export"
     out.mkdir()
-    torch.jit.script(_Const(WALK_ACTION)).save(str(out / "policy.pt"))
+    torch.jit.script(ConstPolicy(WALK_ACTION)).save(str(out / "policy.pt"))
     (out / "policy.json").write_text(json.dumps(policy_metadata(load_config("walk.yaml"), actor_layout(4, "none"),
                                                                 384, 0)))
     return out
@@ -102,7 +94,7 @@ def test_handover_settings_fail_in_one_line(walk_export, tmp_path):
         _env(tmp_path / "nothing_here", 2)
     state = tmp_path / "state"
     state.mkdir()
-    torch.jit.script(_Const(0.0)).save(str(state / "policy.pt"))
+    torch.jit.script(ConstPolicy(0.0)).save(str(state / "policy.pt"))
     (state / "policy.json").write_text(json.dumps(policy_metadata(load_config("base.yaml"), actor_layout(4),
                                                                   390, 0)))
     with pytest.raises(ValueError, match="a walk policy has perception 'none', this one has 'state'"):
