@@ -34,6 +34,12 @@ def compact_cell(cell: Path) -> tuple[int, int]:
     for name, child in module.named_children():
         if "normalizer" not in name:
             child.half()
+    acting = next(k for k in ckpt.ACTING_NETWORKS if k in saved)
+    state = module.state_dict()
+    for name, value in saved[acting].items():  # the export and the resume file of one checkpoint?
+        if name in state and not torch.equal(value.to(state[name].dtype), state[name]):
+            raise SystemExit(f"error: {cell}: {export} and {resume} are of different checkpoints ({acting} {name} "
+                             "differs); publish the pair of one checkpoint")
     atomic_write(export, lambda p: module.save(str(p)))
     meta = json.loads(meta_path.read_text())
     meta["weights"] = EXPORT_WEIGHTS

@@ -48,6 +48,8 @@ pack() {  # per run: NAME.tgz (and with SNAPSHOTS=1 NAME_snapshots.tgz: every ex
   # written to a temporary name and renamed
   for n in "${names[@]}"; do
     local d=$runs/$n files=()
+    # mid-save (the export is written before resume.pt): leave this run for the next round
+    [[ -f $d/resume.pt && $d/export/policy.pt -nt $d/resume.pt ]] && continue
     [[ -f $d/train.log ]] && tail -c 20000 "$d/train.log" > "$d/train.tail"
     for f in resume.pt export/policy.pt export/policy.json curve.csv eval/result.json train.tail; do
       [[ -e $d/$f ]] && files+=("$f")
@@ -70,25 +72,27 @@ for n in "${names[@]}"; do
   if [[ -f $d/latest.pt ]]; then resume=(--resume "$d/latest.pt")
   elif [[ -f policies/$n/resume.pt ]]; then resume=(--resume "policies/$n/resume.pt")
   elif [[ -n ${from[$n]} ]]; then resume=(--resume "${from[$n]}"); fi
+  rm -rf "$d/eval"  # this call's evaluation, or none: never the last call's beside a newer policy
   [[ -f $d/train.log ]] && echo "---- call at $(date -u +%H:%M:%S) UTC" >> "$d/train.log"
   lines_before[$n]=0; [[ -f $d/train.log ]] && lines_before[$n]=$(wc -l < "$d/train.log")
   echo "start $n: ${cfg[$n]} ${resume[*]:-from scratch}${sets[$n]} (package from ${src[$n]})"
-  PYTHONPATH="$PWD/${src[$n]}:$base_path" timeout "$kill_after" $py -m pacman_rl train --config "${cfg[$n]}" \
+  PYTHONPATH="$PWD/${src[$n]}:$base_path" timeout -k 60 "$kill_after" $py -m pacman_rl train --config "${cfg[$n]}" \
     --run-dir "$d" "${resume[@]}" --set "env.num_envs=$worlds" train.max_iterations=1000000 \
     "train.max_minutes=$minutes" "train.save_interval=$save_every" ${sets[$n]} >>"$d/train.log" 2>&1 &
   pid[$n]=$!
 done
 # start-up of each run: seconds from its launch to its first iteration line in this call
-up=0
+up=0; packed=$(date +%s)
 while [[ $up -lt ${#names[@]} ]] && pgrep -P $$ -f "pacman_rl train" >/dev/null; do
   for n in "${names[@]}"; do
     [[ -n ${ready[$n]:-} ]] && continue
-    if tail -n +$(( ${lines_before[$n]} + 1 )) "$runs/$n/train.log" 2>/dev/null | grep -q '^iteration '; then
+    if grep -q '^iteration ' < <(tail -n +$(( ${lines_before[$n]} + 1 )) "$runs/$n/train.log" 2>/dev/null); then
       ready[$n]=$(( $(date +%s) - started )); up=$(( up + 1 )); echo "start-up $n: ${ready[$n]} s to its first iteration"
     elif ! kill -0 "${pid[$n]}" 2>/dev/null; then
       ready[$n]=failed; up=$(( up + 1 )); echo "start-up $n: ended before its first iteration"
     fi
   done
+  (( $(date +%s) - packed >= 30 )) && { pack; packed=$(date +%s); }  # a slow start-up holds back no run's results
   sleep 2
 done
 while pgrep -P $$ -f "pacman_rl train" >/dev/null; do sleep 30; pack; done

@@ -358,8 +358,9 @@ class HomeCfg:
 class HandoverCfg:
     """Hand-over worlds: training for the paper's deployment protocol (SPEC §10). In this share of
     the thrown-at worlds a frozen walk policy keeps the robot between throws, walking it home under
-    the P-controller of ``env.home`` and holding it there, for ``env.throws.interval`` before each
-    throw (from the episode's start, or the end of the last trial window); the policy in training
+    the deploy loop's go-to command (``switch.goto_command``) and holding it there, for
+    ``env.throws.interval`` before each throw (from the episode's start, or the end of the last
+    trial window); the policy in training
     acts from the step after each launch for the trial window (2.4 s), then hands back. So it meets
     every throw as on the robot: its history holds the walk policy's actions and stance. The steps
     the walk policy acted are left out of PPO's policy gradient (``extras["policy_acted"]``); DAgger

@@ -132,7 +132,8 @@ class DeployLoop:
         self.pose = pose_source or (ExternalPose(backend.base_pose) if BASE_POSE in caps else LegOdometry())
         self.true_ball = None
         """The backend's ball state read this step (for recordings; None where it has none)."""
-        self.switch = ModeSwitch(1, self.dt, handover=handover)
+        # without a walk policy the dodge policy acts alone, and the switch (station: dodge at weight 1) says so
+        self.switch = ModeSwitch(1, self.dt, handover=handover if self.walk is not None else "station")
         """Walk ↔ dodge (with a walk policy): by default the paper's hand-over, the walk policy
         keeping the robot until a throw is detected (``switch.HANDOVERS``)."""
         self.stats = LoopStats(filter_acting=0 if self.filter is not None else None)

@@ -41,7 +41,7 @@ from pacman_rl.rotations import (
 )
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import build_model
-from pacman_rl.switch import goto_command
+from pacman_rl.switch import GOTO_LIMITS, goto_command
 
 TRIAL_STEPS = 120
 """Control steps from a launch in which a hit or a fall fails the throw (2.4 s, SPEC §4); the
@@ -120,6 +120,7 @@ class DodgeEnv(VecEnv):
         self._unit_quat = torch.tensor([1.0, 0.0, 0.0, 0.0], **f32)
         hc = env.home
         self._home_limits = torch.tensor([math.inf, math.inf, hc.max_ang_vel], **f32)
+        self._goto_limits = torch.tensor(GOTO_LIMITS, **f32)  # on the device: no host copy in the captured step
         bc = env.barriers
         self.link_table = B.LinkTable.from_model(self.sim.mj_model, ix, margin=bc.margin,
                                                  spacing=bc.point_spacing, device=dev)
@@ -441,7 +442,7 @@ class DodgeEnv(VecEnv):
         cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, hc.kp, hc.kp, self._home_limits, hc.max_lin_vel)
         cmd = torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd))
         if self.walk_policy is not None:  # the walk policy of a hand-over world: the deploy loop's go-to command
-            walk_cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw)
+            walk_cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, limits=self._goto_limits)
             cmd = torch.where(self.walk_acting.unsqueeze(-1), walk_cmd, cmd)
         self.commands.copy_(cmd)
 

@@ -286,7 +286,9 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
             between_over = (phase == BETWEEN) & (switch.mode == WALK) & (switch.arrived | (walked >= walk_max_steps))
         else:
             between_over = (phase == BETWEEN) & (switch.mode == DODGE) & (switch.since_ball >= PASSED_S - 1e-9)
-        if settle_over.any():  # the throw, fired between steps: the next step is its first
+        if settle_over.any():  # the throw, fired between steps: the next step is its first (the dodge policy
+            # acts on it from the observation of the step before, which shows no ball yet: as the paper's
+            # protocol switches policies at the step it injects the throw)
             env.launch(settle_over, plan.index((rows, k)))
         round_ += trial_over.long()
         finished = trial_over & (round_ >= rounds)

@@ -40,11 +40,12 @@ class PacmanPPO(PPO):
         super().compute_returns(obs)
         if self.acted is None:
             return
+        if self.normalize_advantage_per_mini_batch:  # rsl-rl would renormalise the zeroed steps per minibatch
+            raise ValueError("hand-over worlds (extras['policy_acted']) need advantages normalised over the "
+                             "rollout: leave PPO's per-minibatch advantage normalisation off")
         st, mask = self.storage, self.acted.float()
         adv = st.returns - st.values
-        if not self.normalize_advantage_per_mini_batch:
-            n = mask.sum().clamp(min=2.0)
-            mean = (adv * mask).sum() / n
-            std = (((adv - mean) * mask).square().sum() / (n - 1)).sqrt()
-            adv = (adv - mean) / (std + 1e-8)
-        st.advantages = adv * mask
+        n = mask.sum().clamp(min=2.0)
+        mean = (adv * mask).sum() / n
+        std = (((adv - mean) * mask).square().sum() / (n - 1)).sqrt()
+        st.advantages = (adv - mean) / (std + 1e-8) * mask
