@@ -8,8 +8,9 @@ Owns the SDK side of the camera path:
   the modes the device offers, streams depth (z16) and RGB (rgb8) through an ``rs.syncer``, aligns
   them (``rs.align``, colour to depth by default), and gives each frame pair with the device's
   depth units and intrinsics, the SDK's point cloud (``rs.pointcloud``) and a capture time on the
-  robot's clock; it records what it streams (``rs.recorder``) and replays a recording through
-  ``rs.pipeline`` (``enable_device_from_file``), paced by the robot's clock;
+  robot's clock; it records what it streams (``rs.recorder``) and replays a recording through its
+  playback device (``context.load_device``: the recorded sensors into an ``rs.syncer``, as a live
+  camera's), paced by the robot's clock;
 - ``SoftwareD435``: an ``rs.software_device`` that offers a D435i's streams and takes frames from code
   (tests, the latency bench, a desk without a camera);
 - ``HeadCamera``: the callable ``G1LowLevel(camera=...)`` takes: camera → ball segmenter on the
@@ -238,7 +239,7 @@ class RealSenseFrame:
 class RealSenseCamera:
     """Aligned depth + RGB from a D435/D435i (or any ``rs.device`` given), or from a recording.
 
-    ``bag``: replay this file through ``rs.pipeline`` (what ``record`` wrote: pyrealsense2 2.59 writes
+    ``bag``: replay this file (what ``record`` wrote: pyrealsense2 2.59 writes
     ROS 2 ``.db3`` and reads it and the ROS 1 ``.bag`` of older versions); else ``device`` (an
     ``rs.device`` such as ``SoftwareD435().device``), else the connected camera with ``serial`` (any
     serial if None). ``record``: write every frame streamed from the device to this file.
@@ -269,7 +270,6 @@ class RealSenseCamera:
         self._hw_offset: float | None = None
         self._hw_last = -math.inf
         self._sensors: list = []
-        self._pipeline = None
         self._recorder = None
         self.record: Path | None = None
         """The file being recorded to (None: not recording)."""
@@ -322,37 +322,57 @@ class RealSenseCamera:
         rs = self.rs
         if not bag.is_file():
             raise CameraError(f"camera recording not found: {bag}")
-        pipe, cfg = rs.pipeline(), rs.config()
+        self._context = rs.context()  # the playback device's own (kept while it plays)
         try:
-            cfg.enable_device_from_file(str(bag), repeat_playback=False)
-            # not real time from the first frame on: started in real time, the playback runs ahead of a
-            # slow first read and the pipeline drops the first frames (seen: frame 0 in half the starts)
-            cfg.resolve(rs.pipeline_wrapper(pipe)).get_device().as_playback().set_real_time(False)
-            profile = pipe.start(cfg)
+            device = self._context.load_device(str(bag))
         except RuntimeError as err:
             reason = _first_line(err).split("Reason: ")[-1]
             raise CameraError(f"cannot replay {bag}: {reason}") from None
-        self._pipeline = pipe
-        streams = {s.stream_type(): s for s in profile.get_streams()}
+        streams: dict = {}  # stream → (sensor's index, sensor, profile): the first recorded of each
+        for k, sensor in enumerate(device.query_sensors()):
+            for p in sensor.get_stream_profiles():
+                if p.is_video_stream_profile() and p.stream_type() in (rs.stream.depth, rs.stream.color):
+                    streams.setdefault(p.stream_type(), (k, sensor, p))
         missing = [name for name, st in (("depth", rs.stream.depth), ("RGB", rs.stream.color)) if st not in streams]
         if missing:
-            pipe.stop()
-            self._pipeline = None
             raise CameraError(f"{bag} holds no {' and no '.join(missing)} stream: record depth and RGB "
                               "(pacman-play --camera realsense --camera-record FILE)")
-        color_fmt = streams[rs.stream.color].format()
-        if color_fmt not in (rs.format.rgb8, rs.format.bgr8):
-            pipe.stop()
-            self._pipeline = None
-            raise CameraError(f"{bag}: RGB stream in {color_fmt}, expected rgb8 or bgr8")
-        self._bgr = color_fmt == rs.format.bgr8
-        self._pair_ms = 500.0 / max(1, streams[rs.stream.depth].fps())
-        self._depth_to_color = _rotation(streams[rs.stream.depth].get_extrinsics_to(streams[rs.stream.color]))
-        device = profile.get_device()
+        depth, color = streams[rs.stream.depth][2], streams[rs.stream.color][2]
+        if color.format() not in (rs.format.rgb8, rs.format.bgr8):
+            raise CameraError(f"{bag}: RGB stream in {color.format()}, expected rgb8 or bgr8")
+        self._bgr = color.format() == rs.format.bgr8
+        self._pair_ms = 500.0 / max(1, depth.fps())
+        self._depth_to_color = _rotation(depth.get_extrinsics_to(color))
         self.name = f"{describe(device)} recorded in {bag.name}"
-        self._playback = device.as_playback()
-        self._playback.set_real_time(False)  # (the same device: already so)
-        self._duration_ns = self._playback.get_duration().total_seconds() * 1e9
+        self._playback = playback = device.as_playback()
+        # Room for what is read in real time below (the first frames); then the playback waits for the reader.
+        self._syncer = rs.syncer(16)
+        by_sensor: dict[int, tuple] = {}
+        for k, sensor, prof in (streams[rs.stream.depth], streams[rs.stream.color]):
+            by_sensor.setdefault(k, (sensor, []))[1].append(prof)
+        try:
+            for sensor, profs in by_sensor.values():
+                sensor.open(profs if len(profs) > 1 else profs[0])
+                self._sensors.append(sensor)
+            # The playback reads the file from the moment its first sensor starts, and a recorded sensor
+            # not started yet drops what is read for it: started one after the other (as rs.pipeline
+            # does), the later one lost its first frames, and the replay its first pairs, whenever this
+            # thread was slower to start it than the playback's to read them (on a loaded CPU, the first
+            # 1 to 3 pairs of 6 in 1 start of 8; starved, in over half). Paused, it reads nothing until
+            # both run. It is paused and resumed in real time: pause() and resume() wait for the
+            # playback's thread, which in real time never waits for the reader (in non-real time it
+            # does, and a resume then took 10 s); right after, real time is off, so that every frame
+            # waits for a slow reader.
+            playback.set_real_time(True)
+            playback.pause()
+            for sensor in self._sensors:
+                sensor.start(self._syncer)
+            playback.resume()
+            playback.set_real_time(False)
+        except RuntimeError as err:
+            self.close()
+            raise CameraError(f"cannot replay {bag}: {_first_line(err)}") from None
+        self._duration_ns = playback.get_duration().total_seconds() * 1e9
         self._pending = None
         self._ended = False
         self._replay_t0: float | None = None
@@ -361,11 +381,10 @@ class RealSenseCamera:
     # ------------------------------------------------------------------ reading
 
     def _pair(self, frames):
-        """A new (depth, RGB) frameset from ``frames`` (any frameset the syncer or the pipeline gave), or
+        """A new (depth, RGB) frameset from ``frames`` (any frameset the syncer gave, live or replayed), or
         None. The syncer pairs depth with RGB, except while it is still learning the streams (the first
-        frames) and when a frame misses its match window: those come alone. A replaying pipeline gives
-        the newest frame of each stream, so it sometimes pairs a new depth frame with the previous RGB
-        one. Only frames whose timestamps are within half a frame period form a pair; the others wait
+        frames) and when a frame misses its match window: those come alone. Only frames whose
+        timestamps are within half a frame period form a pair; the others wait
         here (the last few of each stream) for their partner, joined with the SDK's
         ``allocate_composite_frame``. A pair older than the last one given is dropped."""
         if not frames:
@@ -418,10 +437,10 @@ class RealSenseCamera:
 
     def _next_recorded(self, timeout_ms: int):
         """The recording's next pair, or None at its end (after the last frame, one short wait for
-        what the pipeline still holds)."""
+        what the syncer still holds)."""
         while not self._ended:
             at_end = self._playback.get_position() >= self._duration_ns - 1
-            ok, frames = self._pipeline.try_wait_for_frames(30 if at_end else timeout_ms)
+            ok, frames = self._syncer.try_wait_for_frames(30 if at_end else timeout_ms)
             if not ok:
                 self._ended = True
                 break
@@ -528,9 +547,6 @@ class RealSenseCamera:
                 except RuntimeError:
                     pass
         self._sensors = []
-        if self._pipeline is not None:
-            self._pipeline.stop()
-            self._pipeline = None
         self._last = None
         self._recorder = None  # the recorder writes its file as it is released
 
