@@ -89,6 +89,10 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
         (export / "policy.json").write_text(json.dumps(policy_metadata(cfg, layout, 390, 0)))
     with pytest.raises(FileNotFoundError, match="no walk policy export"):
         run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu")
+    with pytest.raises(FileNotFoundError, match="--walk-policy .*nowhere"):
+        run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu",
+                 walk_policy=tmp_path / "nowhere")
+    assert not (tmp_path / "out").exists()  # a grid that fails leaves no files
     rows = run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu", regimes=("reset",))
     assert {(r["barrier"], r["perception"]) for r in rows} == {("none", "state"), ("joint_cbf", "state"),
                                                                 ("joint_cbf_filter", "state")}
@@ -99,6 +103,17 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
     # two worker processes: the same rows in the same order
     assert run_grid(tmp_path / "runs", tmp_path / "out2", throws_n=3, seed=0, device="cpu", regimes=("reset",),
                     jobs=2) == rows
+
+
+def test_grid_table_names_the_deployment_walk_policy():
+    from pacman_rl.eval.benchmark import results_markdown
+
+    row = dict(regime="deployment", perception="state", row="state", barrier="link_cbf", policy="p", successes=9,
+               throws=10, falls=0, success_pct=90.0, ci_low=60.0, ci_high=98.0, fall_pct=0.0, recovery_falls=3,
+               handover="throw", walk_policy="results/walk_cpu/export/policy.pt", ball_source="truth")
+    md = results_markdown([row], 10, 0)
+    assert "| deployment | state | — / 96 | 90 [60, 98] / 93 (-3) |" in md
+    assert "walk policy: results/walk_cpu/export/policy.pt" in md and "state/link_cbf: 3" in md
 
 
 def test_goto_command_points_home():

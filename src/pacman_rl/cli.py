@@ -193,7 +193,8 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="write throws.json and result.json here")
     ap.add_argument("--perception", default=None, choices=["state", "fixed_camera", "gimbal"],
                     help="observation to feed (default: the policy.json's, or state)")
-    ap.add_argument("--walk-policy", default=None, help="deployment regime: export of configs/walk.yaml")
+    ap.add_argument("--walk-policy", default=None,
+                    help="deployment regime: export of configs/walk.yaml (--grid: default, the latest one under GRID)")
     ap.add_argument("--rounds", type=_positive_int, default=12, help="deployment regime: throws per world")
     ap.add_argument("--handover", default="throw", choices=["throw", "station"],
                     help="deployment regime: when the dodge policy takes over (throw: at the throw, from the walk "
@@ -228,7 +229,7 @@ def eval_main(argv=None) -> None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
                      regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source or "truth",
-                     handover=args.handover)
+                     handover=args.handover, walk_policy=args.walk_policy)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
 

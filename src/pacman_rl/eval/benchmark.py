@@ -428,10 +428,12 @@ def find_walk_policy(runs_dir: str | Path) -> Path | None:
 
 def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
              num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12,
-             jobs: int = 1, ball_source: str = "truth", handover: str = "throw") -> list[dict]:
+             jobs: int = 1, ball_source: str = "truth", handover: str = "throw",
+             walk_policy: str | Path | None = None) -> list[dict]:
     """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
 
-    The deployment regime needs a walk policy export under ``runs_dir`` (configs/walk.yaml).
+    The deployment regime needs a walk policy (configs/walk.yaml): ``walk_policy`` (an export), else
+    the latest export of one under ``runs_dir``; every deployment row records which.
     ``jobs`` > 1 evaluates that many entries at once in worker processes (same rows, same order).
     Each cell runs as it was trained (its ball source, its gimbal aim); ``ball_source`` applies to
     the entries of the cells trained on the truth that read the ball (state cells, +filter
@@ -444,11 +446,13 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     if not Path(runs_dir).is_dir():
         raise FileNotFoundError(f"no such folder: {runs_dir} (--grid takes the folder that holds the training runs)")
     cells = find_cells(runs_dir)
-    walk_path = find_walk_policy(runs_dir)
+    walk_path = find_walk_policy(runs_dir) if walk_policy is None else Path(walk_policy)
+    if walk_policy is not None and not walk_path.exists():
+        raise FileNotFoundError(f"--walk-policy {walk_policy}: no such file or folder (an export of configs/walk.yaml)")
     if "deployment" in regimes and walk_path is None:
         raise FileNotFoundError(f"no walk policy export (perception 'none') under {runs_dir}: the deployment regime "
-                                f"needs one (pacman-train --config walk.yaml --run-dir {Path(runs_dir) / 'walk'}), "
-                                "or evaluate the reset regime only (--regime reset)")
+                                f"needs one (pacman-train --config walk.yaml --run-dir {Path(runs_dir) / 'walk'}, or "
+                                "--walk-policy DIR), or evaluate the reset regime only (--regime reset)")
     throws = seeded_throws(throws_n, seed)
     entries = []
     for (barrier, row), path in sorted(cells.items()):
@@ -514,7 +518,8 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
                 falls=sum(res.falls),
                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
                 fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0),
-                handover=res.extra.get("handover", ""))
+                handover=res.extra.get("handover", ""),
+                walk_policy=walk_path if entry["regime"] == "deployment" else "")
 
 
 def _write_csv(rows: list[dict], path: Path) -> None:
@@ -576,10 +581,12 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
                  if falls else "")]
     deployed = [r for r in rows if r["regime"] == "deployment"]
     handovers = sorted({r.get("handover") for r in deployed if r.get("handover")})
+    walks = sorted({str(r.get("walk_policy")) for r in deployed if r.get("walk_policy")})
     if handovers:
         lines += ["", f"Deployment hand-over: {', '.join(handovers)} (throw: the walk policy holds the robot at "
                   "its station and the dodge policy takes over at the throw, no blend, as the paper runs it; "
-                  "station: the dodge policy stands at the station before the throw)."]
+                  "station: the dodge policy stands at the station before the throw)"
+                  + (f"; walk policy: {', '.join(walks)}." if walks else ".")]
     if deployed:
         lines += ["", "Recovery falls (deployment, outside the trial windows, under the walk policy or the "
                   "blend): " + ", ".join(f"{name(r)}: {r.get('recovery_falls', 0)}" for r in deployed)]
