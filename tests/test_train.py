@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -74,10 +75,17 @@ def test_resume_continues_iterations_and_optimiser(state_run, tmp_path):
     """Resume, under a wall-clock budget that is spent after the first iteration (not the 1000)."""
     run = tmp_path / "resumed"
     shutil.copytree(state_run, run)
+    with open(run / "curve.csv") as f:  # the run had gone on past its last checkpoint, then crashed
+        lines = f.read().splitlines()
+    (run / "curve.csv").write_text("\n".join([*lines, "3" + lines[-1][1:], "4" + lines[-1][1:]]) + "\n")
     train("link_cbf_state.yaml", [*TINY, _amp(), "train.max_iterations=1000", "train.max_minutes=1e-6"],
           run_dir=str(run), resume=str(run / "latest.pt"))
     ckpt = torch.load(run / "latest.pt", weights_only=False)
     assert ckpt["iter"] == 2 and (run / "model_3.pt").is_file()
+    with open(run / "curve.csv") as f:  # the unsaved iterations' rows gave way to the ones trained again
+        curve = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in curve] == [1, 2, 3]
+    assert curve[2]["train_seconds"] != curve[1]["train_seconds"]
     before = torch.load(state_run / "latest.pt", weights_only=False)
     assert ckpt["optimizer_state_dict"]["state"][0]["step"] > before["optimizer_state_dict"]["state"][0]["step"]
 

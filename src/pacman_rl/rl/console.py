@@ -82,6 +82,25 @@ def append_curve_row(path: Path, row: dict) -> None:
         writer.writerow({k: _significant(v) for k, v in row.items()})
 
 
+def drop_curve_rows_after(path: Path, iteration: int) -> int:
+    """Remove the rows of ``curve.csv`` past ``iteration`` (a run resumed from an earlier checkpoint
+    of its own directory, e.g. after a crash: those iterations were not saved and are done again);
+    returns how many were removed (the file rewritten through a temporary name)."""
+    if not path.is_file():
+        return 0
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames or list(CURVE_FIELDS), list(reader)
+    kept = [r for r in rows if not (r.get("iteration") or "").isdigit() or int(r["iteration"]) <= iteration]
+    if len(kept) < len(rows):
+        with open(path.with_name(path.name + ".tmp"), "w", newline="") as g:
+            writer = csv.DictWriter(g, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(kept)
+        path.with_name(path.name + ".tmp").replace(path)
+    return len(rows) - len(kept)
+
+
 def _significant(value, digits: int = 6):
     """A float of a ``curve.csv`` row to ``digits`` significant digits (a published cell's curve
     stays small); other values as they are."""

@@ -36,7 +36,14 @@ from pacman_rl.config import (
 )
 from pacman_rl.rl import checkpoint as ckpt
 from pacman_rl.rl.checkpoint import RESUME_FORMAT, RESUME_LIMIT_BYTES, compact_checkpoint, expand_checkpoint  # noqa: F401
-from pacman_rl.rl.console import CURVE_FIELDS, CURVE_RATES, Progress, learning_curve_values, quiet_stdout  # noqa: F401
+from pacman_rl.rl.console import (  # noqa: F401
+    CURVE_FIELDS,
+    CURVE_RATES,
+    Progress,
+    drop_curve_rows_after,
+    learning_curve_values,
+    quiet_stdout,
+)
 from pacman_rl.rl.learners import (  # noqa: F401
     LEARNERS,
     amp_config,
@@ -276,6 +283,10 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
         runner.load(str(resume_path), loaded=loaded)
         _say(f"resumed {resume_path}: {runner.iterations_done} iterations done, "
              f"{runner.logger.tot_timesteps:,} env steps so far")
+        dropped = drop_curve_rows_after(out / "curve.csv", runner.iterations_done) if _rank() == 0 else 0
+        if dropped:
+            _say(f"{out / 'curve.csv'}: removed its {dropped} rows after iteration {runner.iterations_done} "
+                 "(not saved; they are trained again)")
     created = not out.exists()
     with StopRequest(runner.seconds_left_in_iteration) as stop:
         runner.stop_request = stop
