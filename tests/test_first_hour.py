@@ -27,6 +27,13 @@ TRAIN = [shutil.which("pacman-train") or "pacman-train"]
 QUIET_ENV = dict(os.environ, OMP_NUM_THREADS="1")
 
 
+def _ctrl_c_as_from_a_terminal():
+    """Popen ``preexec_fn``: SIGINT at its default in the child, so that Python installs its Ctrl-C
+    handler there. A test run started as a background job (``pytest &`` in a script) ignores
+    SIGINT, and a child would inherit that and never see the test's Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_cpu_default_is_a_cpu_sized_world_count(tmp_path, capsys):
     train("link_cbf_state.yaml", TINY, run_dir=str(tmp_path / "auto"))
     lines = capsys.readouterr().out.splitlines()
@@ -98,7 +105,8 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
     sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=6", "train.save_interval=1000",
             "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp.hidden_dims=[32]"]
     proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", *sets],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=QUIET_ENV)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=QUIET_ENV,
+                            preexec_fn=_ctrl_c_as_from_a_terminal)
     seen = []
     for line in proc.stdout:  # wait until an iteration has finished, then interrupt
         seen.append(line)
@@ -422,7 +430,7 @@ def test_ctrl_c_before_training_is_one_line_and_leaves_nothing(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set",
                              "env.num_envs=8"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=QUIET_ENV)
+                            env=QUIET_ENV, preexec_fn=_ctrl_c_as_from_a_terminal)
     header = proc.stdout.readline()
     assert header.startswith("pacman-train link_cbf_state.yaml: PPO on cpu"), header
     proc.send_signal(signal.SIGINT)  # the header is printed just before the environment is built
