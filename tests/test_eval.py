@@ -111,7 +111,8 @@ def test_grid_table_names_the_deployment_walk_policy():
     row = dict(regime="deployment", perception="state", row="state", barrier="link_cbf", policy="p", successes=9,
                throws=10, falls=0, success_pct=90.0, ci_low=60.0, ci_high=98.0, fall_pct=0.0, recovery_falls=3,
                handover="throw", walk_policy="results/walk_cpu/export/policy.pt", ball_source="truth")
-    md = results_markdown([row], 10, 0)
+    md = results_markdown([row], 12, 0)
+    assert md.startswith("Success % over 12 seeded reset throws and 10 deployment throws (seed 0)")
     assert "| deployment | state | — / 96 | 90 [60, 98] / 93 (-3) |" in md
     assert "walk policy: results/walk_cpu/export/policy.pt" in md and "state/link_cbf: 3" in md
 
@@ -152,6 +153,20 @@ def test_trace_plot_and_rerun_recording(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     saved = json.loads((tmp_path / "result.json").read_text())
     assert saved["hits"] == result.hits and saved["summary"] == result.summary()
+    assert saved["throws"] == 3 and saved["seed"] == json.loads((tmp_path / "throws.json").read_text())["seed"]
+
+
+def test_a_deployment_sweep_records_the_throws_it_runs():
+    """throws.json of the deployment regime: the (worlds, rounds) plan the regime flies, UP and DOWN
+    alternating in every world, not the reset regime's sample."""
+    from pacman_rl.eval.benchmark import deployment_throws, throws_record
+
+    record = throws_record("deployment", 30, 4, rounds=6)
+    assert (record["regime"], record["seed"], record["worlds"], record["rounds"]) == ("deployment", 4, 5, 6)
+    assert record["up"] == [[True, False] * 3] * 5
+    assert record["aim"] == deployment_throws(5, 6, 4).as_dict()["aim"]
+    reset = throws_record("reset", 30, 4)
+    assert reset["regime"] == "reset" and len(reset["up"]) == 30
 
 
 def test_results_table_reports_falls_and_recovery_falls():

@@ -658,8 +658,8 @@ class DistillCfg:
     final_learning_rate: float = 1e-4
     """Step size the cosine schedule reaches after ``decay_iterations`` and keeps."""
     decay_iterations: int = 2500
-    """Iterations over which the step size decays (about 100 minutes of 64 worlds on 2 CPU cores,
-    or 20 minutes of 4096 worlds on an H100)."""
+    """Iterations over which the step size decays (about 130 minutes of 64 worlds on 2 CPU cores at
+    the measured 3.2 s per iteration: a 100-minute CPU run ends near 3e-4)."""
     max_grad_norm: float = 1.0
 
 

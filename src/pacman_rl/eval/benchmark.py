@@ -215,6 +215,16 @@ def deployment_worlds(throws_n: int, rounds: int) -> int:
     return max(1, throws_n // rounds)
 
 
+def throws_record(regime: str, throws_n: int, seed: int, rounds: int = 12) -> dict:
+    """``throws.json``: the throws a regime's sweep of ``throws_n`` throws runs (the deployment
+    regime's as (worlds, rounds) lists, world-major, UP and DOWN alternating)."""
+    if regime == "deployment":
+        worlds = deployment_worlds(throws_n, rounds)
+        return {"seed": seed, "regime": regime, "worlds": worlds, "rounds": rounds,
+                **deployment_throws(worlds, rounds, seed).as_dict()}
+    return {"seed": seed, "regime": regime, **seeded_throws(throws_n, seed).as_dict()}
+
+
 def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int, rounds: int = 12,
                           device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS,
                           log: list | None = None, handover: str = "throw") -> Result:
@@ -350,8 +360,9 @@ def evaluate(policy_spec: str, throws_n: int = 100, seed: int = 0, regime: str =
     if out:
         out_dir = Path(out)
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
-        payload = {"policy": policy_spec, "regime": regime, "perception": policy.perception,
+        (out_dir / "throws.json").write_text(json.dumps(throws_record(regime, throws_n, seed, rounds)))
+        payload = {"policy": policy_spec, "regime": regime, "seed": seed, "throws": result.n,
+                   "perception": policy.perception,
                    "barrier_filter": barrier_filter, "ball_source": policy.ball_source,
                    "gimbal_aim": policy.gimbal_aim if policy.perception == "gimbal" else None,
                    **({"handover": handover, "walk_policy": walk_policy,
@@ -483,7 +494,9 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
         rows = [run(entry) for entry in entries]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "throws.json").write_text(json.dumps({"seed": seed, **throws.as_dict()}))
+    (out / "throws.json").write_text(json.dumps(throws_record("reset", throws_n, seed)))
+    if "deployment" in regimes:
+        (out / "deployment_throws.json").write_text(json.dumps(throws_record("deployment", throws_n, seed, rounds)))
     _write_csv(rows, out / "results.csv")
     (out / "results.md").write_text(results_markdown(rows, throws_n, seed))
     plot_success_vs_observability(rows, out / "success_vs_observability.png")
@@ -548,7 +561,10 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
               "not the truth." if estimated else "")
     extra = sorted({(r["regime"], r["row"]) for r in rows if r.get("row") in ROW_LABELS},
                    key=lambda k: (k[0] != "reset", k[1]))
-    lines = [f"Success % over {throws_n} seeded throws (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ)."
+    deployed_n = sorted({r["throws"] for r in rows if r["regime"] == "deployment"})
+    over = (f"{throws_n} seeded throws" if not deployed_n else
+            f"{throws_n} seeded reset throws and {'/'.join(map(str, deployed_n))} deployment throws")
+    lines = [f"Success % over {over} (seed {seed}); each cell: ours [95 % Wilson] / paper (Δ)."
              + source, "", "| regime | perception | " + " | ".join(COLUMN_LABELS.get(c, c) for c in BARRIER_COLUMNS)
              + " |", "|---|---|" + "---|" * len(BARRIER_COLUMNS)]
     asked = {r["regime"] for r in rows}
@@ -588,8 +604,9 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
                   "station: the dodge policy stands at the station before the throw)"
                   + (f"; walk policy: {', '.join(walks)}." if walks else ".")]
     if deployed:
-        lines += ["", "Recovery falls (deployment, outside the trial windows, under the walk policy or the "
-                  "blend): " + ", ".join(f"{name(r)}: {r.get('recovery_falls', 0)}" for r in deployed)]
+        lines += ["", "Recovery falls (deployment, outside the trial windows: the dodge policy's 0.5 s after a "
+                  "window, the walk back under the walk policy, and with the station hand-over the blend): "
+                  + ", ".join(f"{name(r)}: {r.get('recovery_falls', 0)}" for r in deployed)]
     return "\n".join(lines) + "\n"
 
 
