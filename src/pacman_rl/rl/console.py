@@ -65,15 +65,9 @@ def append_curve_row(path: Path, row: dict) -> None:
     """Append ``row`` to ``curve.csv``; a file with older columns is first rewritten with these
     (its rows keep their values, new columns empty)."""
     if path.is_file():
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            if tuple(reader.fieldnames or ()) != CURVE_FIELDS:
-                rows = list(reader)
-                with open(path.with_name(path.name + ".tmp"), "w", newline="") as g:
-                    writer = csv.DictWriter(g, fieldnames=CURVE_FIELDS, extrasaction="ignore")
-                    writer.writeheader()
-                    writer.writerows(rows)
-                path.with_name(path.name + ".tmp").replace(path)
+        fields, rows = _read_curve(path)
+        if tuple(fields) != CURVE_FIELDS:
+            _rewrite_curve(path, CURVE_FIELDS, rows)
     new = not path.is_file()
     with open(path, "a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
@@ -88,17 +82,29 @@ def drop_curve_rows_after(path: Path, iteration: int) -> int:
     returns how many were removed (the file rewritten through a temporary name)."""
     if not path.is_file():
         return 0
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        fields, rows = reader.fieldnames or list(CURVE_FIELDS), list(reader)
+    fields, rows = _read_curve(path)
     kept = [r for r in rows if not (r.get("iteration") or "").isdigit() or int(r["iteration"]) <= iteration]
     if len(kept) < len(rows):
-        with open(path.with_name(path.name + ".tmp"), "w", newline="") as g:
-            writer = csv.DictWriter(g, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(kept)
-        path.with_name(path.name + ".tmp").replace(path)
+        _rewrite_curve(path, fields or CURVE_FIELDS, kept)
     return len(rows) - len(kept)
+
+
+def _read_curve(path: Path) -> tuple[list[str], list[dict]]:
+    """The header and the rows of a ``curve.csv``."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        return list(reader.fieldnames or ()), list(reader)
+
+
+def _rewrite_curve(path: Path, fields, rows: list[dict]) -> None:
+    """Write ``curve.csv`` anew with ``fields`` (columns a row lacks left empty, others dropped),
+    through a temporary name."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as g:
+        writer = csv.DictWriter(g, fieldnames=list(fields), extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
 
 
 def _significant(value, digits: int = 6):
