@@ -14,6 +14,7 @@ import contextlib
 import csv
 import io
 import math
+import os
 import shutil
 import statistics
 import sys
@@ -134,9 +135,6 @@ def pct(x: float) -> str:
 def terminal_width() -> int:
     """Columns of the terminal (``COLUMNS`` where set). Output to a file or pipe (a log, a GPU job's
     train.log) is not wrapped by anything: there the whole line is kept."""
-    import os
-    import sys
-
     if "COLUMNS" not in os.environ and not sys.stdout.isatty():
         return 10_000
     return shutil.get_terminal_size((80, 24)).columns
