@@ -55,7 +55,7 @@ def truth_projection(env, q_target: torch.Tensor):
 def run(throws_n: int, seed: int, overrides: list[str], flight_s: float = 0.6, use_filter: bool = False) -> dict:
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.envs.launcher import seeded_throws
-    from pacman_rl.eval.benchmark import SETTLE_STEPS, PolicyAdapter, eval_config
+    from pacman_rl.eval.trials import SETTLE_STEPS, PolicyAdapter, eval_config
 
     policy = PolicyAdapter("zero", "state", use_filter, "estimator")
     env = DodgeEnv(eval_config(policy, throws_n, "cpu", seed, overrides))

@@ -178,8 +178,9 @@ def test_the_state_cell_fine_tuned_on_the_estimate_is_its_own_grid_row(tmp_path,
 
     from pacman_rl.config import load_config
     from pacman_rl.contract import actor_layout, policy_metadata
-    from pacman_rl.eval import benchmark
-    from pacman_rl.eval.benchmark import PolicyAdapter, Result, eval_config, run_grid
+    from pacman_rl.eval import grid
+    from pacman_rl.eval.grid import run_grid
+    from pacman_rl.eval.trials import PolicyAdapter, Result, eval_config
     from pacman_rl.rl.train import train
 
     run = tmp_path / "runs" / "link_cbf_state_est"
@@ -212,7 +213,7 @@ def test_the_state_cell_fine_tuned_on_the_estimate_is_its_own_grid_row(tmp_path,
         k = len(ran)  # a different outcome per entry, so that each lands in its own table cell
         return Result(policy.spec, "reset", [i < k % 3 for i in range(len(throws))], [False] * len(throws))
 
-    monkeypatch.setattr(benchmark, "run_reset_regime", fake_reset_regime)
+    monkeypatch.setattr(grid, "run_reset_regime", fake_reset_regime)
     rows = run_grid(tmp_path / "runs", tmp_path / "grid", throws_n=4, seed=0, device="cpu", regimes=("reset",))
     assert sorted(ran) == sorted([("state", "none", "estimator", "oracle"), ("state", "none", "truth", "oracle"),
                                   ("state", "joint_cbf_filter", "truth", "oracle"),

@@ -11,7 +11,8 @@ from conftest import ConstPolicy
 from pacman_rl import cli
 from pacman_rl.config import load_config
 from pacman_rl.contract import actor_layout, policy_metadata
-from pacman_rl.eval.benchmark import Result, evaluate, wilson_interval
+from pacman_rl.eval.benchmark import evaluate
+from pacman_rl.eval.trials import Result, wilson_interval
 from pacman_rl.robot import g1
 
 
@@ -78,7 +79,7 @@ class _Zero(torch.nn.Module):
 
 
 def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
-    from pacman_rl.eval.benchmark import run_grid
+    from pacman_rl.eval.grid import run_grid
 
     for name, _ in (("none_state", "none"), ("joint_cbf_state", "joint_cbf")):
         export = tmp_path / "runs" / name / "20260101-000000" / "export"
@@ -106,7 +107,7 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
 
 
 def test_grid_table_names_the_deployment_walk_policy():
-    from pacman_rl.eval.benchmark import results_markdown
+    from pacman_rl.eval.grid import results_markdown
 
     row = dict(regime="deployment", perception="state", row="state", barrier="link_cbf", policy="p", successes=9,
                throws=10, falls=0, success_pct=90.0, ci_low=60.0, ci_high=98.0, fall_pct=0.0, recovery_falls=3,
@@ -128,7 +129,8 @@ def test_goto_command_points_home():
 
 
 def test_deployment_regime_accounts_for_every_throw(tmp_path):
-    from pacman_rl.eval.benchmark import PolicyAdapter, run_deployment_regime
+    from pacman_rl.eval.deployment import run_deployment_regime
+    from pacman_rl.eval.trials import PolicyAdapter
 
     (tmp_path / "dodge").mkdir()
     (tmp_path / "walk").mkdir()
@@ -159,7 +161,8 @@ def test_trace_plot_and_rerun_recording(tmp_path):
 def test_a_deployment_sweep_records_the_throws_it_runs():
     """throws.json of the deployment regime: the (worlds, rounds) plan the regime flies, UP and DOWN
     alternating in every world, not the reset regime's sample."""
-    from pacman_rl.eval.benchmark import deployment_throws, throws_record
+    from pacman_rl.eval.benchmark import throws_record
+    from pacman_rl.eval.deployment import deployment_throws
 
     record = throws_record("deployment", 30, 4, rounds=6)
     assert (record["regime"], record["seed"], record["worlds"], record["rounds"]) == ("deployment", 4, 5, 6)
@@ -170,7 +173,7 @@ def test_a_deployment_sweep_records_the_throws_it_runs():
 
 
 def test_results_table_reports_falls_and_recovery_falls():
-    from pacman_rl.eval.benchmark import results_markdown
+    from pacman_rl.eval.grid import results_markdown
 
     row = dict(regime="deployment", perception="gimbal", barrier="link_cbf", successes=90, throws=96, falls=2,
                success_pct=93.75, ci_low=87.0, ci_high=97.1, fall_pct=2.1, recovery_falls=3)
@@ -192,7 +195,8 @@ def test_throw_handover_walk_until_the_throw_then_the_dodge_policy_alone(tmp_pat
     """The paper's protocol: the walk policy acts on every step before each throw, the dodge policy
     on every step of its trial from the throw's own step on, with no blend, and the dodge policy's
     first observation of each throw holds the walk policy's last actions."""
-    from pacman_rl.eval.benchmark import SETTLE_DEPLOY_STEPS, PolicyAdapter, run_deployment_regime
+    from pacman_rl.eval.deployment import SETTLE_DEPLOY_STEPS, run_deployment_regime
+    from pacman_rl.eval.trials import PolicyAdapter
 
     for name in ("dodge", "walk"):
         (tmp_path / name).mkdir()

@@ -48,7 +48,8 @@ def test_progress_lines_inside_long_phases(tmp_path, capsys, monkeypatch):
     """The loop names every phase (each collection step, the learning) to the progress reporter,
     which prints a line once a phase has lasted ``every_s`` (a fake clock here: no test depends on
     the machine's speed); the benchmark prints its own."""
-    from pacman_rl.eval.benchmark import Progress, evaluate
+    from pacman_rl.eval.benchmark import evaluate
+    from pacman_rl.eval.trials import Progress
     from pacman_rl.rl import train as T
 
     phases = []
@@ -549,7 +550,7 @@ def test_the_grid_shows_what_was_asked_and_breaks_lines_at_missing_cells(tmp_pat
     perception without a policy instead of a line drawn through it."""
     import matplotlib.axes
 
-    from pacman_rl.eval.benchmark import plot_success_vs_observability, results_markdown
+    from pacman_rl.eval.grid import plot_success_vs_observability, results_markdown
 
     row = dict(regime="reset", barrier="link_cbf", successes=5, throws=10, falls=0, success_pct=50.0, ci_low=30.0,
                ci_high=70.0, fall_pct=0.0)

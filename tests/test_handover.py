@@ -79,7 +79,7 @@ def test_walk_command_goes_home_and_eval_turns_handover_off(walk_export):
     env.home_yaw.copy_(st["yaw"])
     env._update_commands(torch.ones(2, dtype=torch.bool))
     assert (env.commands[:, 0] > 0.3).all()  # the walk policy is walked toward home
-    from pacman_rl.eval.benchmark import PolicyAdapter, eval_config
+    from pacman_rl.eval.trials import PolicyAdapter, eval_config
 
     assert eval_config(PolicyAdapter("statue"), 2, "cpu", 0).env.handover.fraction == 0.0
 
@@ -120,3 +120,131 @@ def test_ppo_learns_only_from_its_own_steps(walk_export):
     assert (adv[~acted] == 0).all()
     own = adv[acted]
     assert abs(float(own.mean())) < 1e-5 and abs(float(own.std()) - 1.0) < 1e-3
+
+
+class _ScriptedEnv:
+    """A stand-in for ``DodgeEnv`` in the deployment regime: no physics, the robot stays at its
+    station, and a fall comes at the control steps of ``falls_at`` (a recovery fall: the world is
+    respawned, as the env's auto-reset does). Hits never come."""
+
+    def __init__(self, cfg, cuda_graph=None, falls_at=()):
+        from tensordict import TensorDict
+
+        n = cfg.env.num_envs
+        self.num_envs, self.device, self.dt, self.num_actor_obs = n, torch.device("cpu"), 0.02, 390
+        self.home_xy, self.commands = torch.zeros(n, 2), torch.zeros(n, 3)
+        self.last_hit = torch.zeros(n, dtype=torch.bool)
+        self.last_fall = torch.zeros(n, dtype=torch.bool)
+        self.falls_at, self.t = set(falls_at), 0
+        self._obs = TensorDict({"actor": torch.zeros(n, 390)}, batch_size=[n])
+
+    def get_observations(self):
+        return self._obs
+
+    def _state(self):
+        n = self.num_envs
+        return {"pelvis_pos_w": torch.zeros(n, 3), "yaw": torch.zeros(n)}
+
+    def step(self, actions):
+        self.t += 1
+        self.last_fall = torch.full((self.num_envs,), self.t in self.falls_at)
+        return self._obs, None, self.last_fall.clone(), {}
+
+    def launch(self, mask, throws):
+        pass
+
+
+def test_a_throw_after_a_recovery_fall_is_a_respawn_throw_and_the_handover_figure_leaves_it_out(monkeypatch):
+    """Deployment regime, one world, 3 throws: the first from the clean spawn (respawn), the second
+    after the walk policy walked the robot back (hand-over), a recovery fall between the second and
+    the third throw, so the third is a respawn throw; the hand-over figure counts the second alone."""
+    from conftest import ConstPolicy
+
+    import pacman_rl.envs.dodge as dodge_module
+    from pacman_rl.eval.deployment import SETTLE_DEPLOY_STEPS, run_deployment_regime
+    from pacman_rl.eval.trials import PolicyAdapter
+
+    class _Const(PolicyAdapter):
+        def __init__(self):
+            self.spec, self.module, self.meta, self.perception = "const", ConstPolicy(0.0), {}, "state"
+            self.barrier_filter, self.ball_source, self.gimbal_aim, self.freeze = False, "truth", "oracle", False
+
+        def check_input(self, obs_dim):
+            pass
+
+    # throw k is launched after the hold; its trial is TRIAL_STEPS, then 0.5 s until "passed", then the
+    # (instant) walk back: the second trial ends before step 2 × (50 + 120) + 25 + 50 = 415
+    between_second_and_third = 2 * (SETTLE_DEPLOY_STEPS + TRIAL_STEPS) + 30
+    monkeypatch.setattr(dodge_module, "DodgeEnv",
+                        lambda cfg, cuda_graph=None: _ScriptedEnv(cfg, falls_at=(between_second_and_third,)))
+    result = run_deployment_regime(_Const(), _Const(), worlds=1, rounds=3, device="cpu", handover="throw")
+    assert result.starts == ["respawn", "handover", "respawn"]
+    assert result.up == [True, False, True] and result.extra["recovery_falls"] == 1
+    assert result.successes == 3
+    split = result.split()
+    assert split["handover"] == (1, 1) and split["respawn"] == (2, 2)
+    line = result.summary()
+    assert "| hand-over 1/1 = 100.0%" in line and "| respawn 2/2" in line and "| recovery falls 1" in line
+    assert result.record()["split"]["handover"] == {"successes": 1, "throws": 1}
+
+
+@pytest.fixture(scope="module")
+def walk_pool(tmp_path_factory):
+    """Two walk exports that give different constant actions (a pool of two)."""
+    out = []
+    for k, value in enumerate((-0.05, -0.02)):
+        d = tmp_path_factory.mktemp(f"walk{k}") / "export"
+        d.mkdir()
+        torch.jit.script(ConstPolicy(value)).save(str(d / "policy.pt"))
+        (d / "policy.json").write_text(json.dumps(policy_metadata(load_config("walk.yaml"), actor_layout(4, "none"),
+                                                                  384, 0)))
+        out.append(d)
+    return out
+
+
+def test_each_handover_episode_draws_its_walk_policy_from_the_pool(walk_pool):
+    cfg = cpu_config(8, "env.handover.fraction=1.0", f"env.handover.walk_policy=[{walk_pool[0]},{walk_pool[1]}]",
+                     "env.throws.standing_fraction=0.0", "env.throws.interval=[1.0,1.5]", "env.reference_init=0.0",
+                     "seed=3")
+    assert cfg.env.handover.walk_policy == (str(walk_pool[0]), str(walk_pool[1]))
+    env = DodgeEnv(cfg, freeze_robot=True)
+    assert len(env.walk_policies) == 2
+    picks = env.walk_index.clone()
+    assert set(picks.tolist()) == {0, 1}  # both members drawn across 8 worlds (seed 3)
+    env.step(torch.full((8, 29), POLICY_ACTION))
+    expected = torch.where(picks == 0, -0.05, -0.02)
+    acted = env.walk_acting.clone()
+    assert torch.allclose(env.actions[:, 0], expected) and not acted.logical_not().any()
+    # a new episode draws again, from the same pool
+    before = env.walk_index.clone()
+    env._reset(torch.ones(8, dtype=torch.bool))
+    assert env.walk_index.shape == before.shape and env.walk_index.max() <= 1
+
+
+def test_wandering_handover_worlds_walk_on_random_commands_until_the_throw(walk_pool):
+    cfg = cpu_config(6, "env.handover.fraction=1.0", f"env.handover.walk_policy={walk_pool[0]}",
+                     "env.handover.wander_fraction=1.0", "env.throws.standing_fraction=0.0",
+                     "env.throws.interval=[3.0,4.0]", "env.reference_init=0.0", "env.walk.still_fraction=0.0",
+                     "env.walk.resample_time=[0.2,0.3]")
+    env = DodgeEnv(cfg, freeze_robot=True)
+    assert env.wander_world.all()
+    lo = torch.tensor([cfg.env.walk.lin_vel_x[0], cfg.env.walk.lin_vel_y[0], cfg.env.walk.ang_vel_z[0]])
+    hi = torch.tensor([cfg.env.walk.lin_vel_x[1], cfg.env.walk.lin_vel_y[1], cfg.env.walk.ang_vel_z[1]])
+    seen = []
+    for _ in range(40):  # 0.8 s, before any throw: the walk policy acts on its wandering command
+        env.step(torch.zeros(6, 29))
+        assert env.walk_acting.all()
+        assert torch.equal(env.commands, env.wander_command)
+        assert ((env.commands >= lo) & (env.commands <= hi)).all()
+        seen.append(env.commands.clone())
+    changes = sum(int((a != b).any(-1).sum()) for a, b in zip(seen, seen[1:]))
+    assert changes >= 6 * 2  # held 0.2–0.3 s: every world has had new commands
+    # a wandering world's station moves to where its throw found the robot
+    for _ in range(200):
+        env.step(torch.zeros(6, 29))
+        if env.launcher.launched.any():
+            break
+    fired = env.launcher.launched
+    assert fired.any()
+    st = env._state()
+    assert torch.allclose(env.home_xy[fired], st["pelvis_pos_w"][fired, :2], atol=1e-5)

@@ -350,3 +350,39 @@ def test_std_floor_and_random_episode_start():
     assert float(runner.alg.get_policy().output_std.detach().min()) == pytest.approx(0.05)
     runner.learn(1, init_at_random_ep_len=cfg.train.random_episode_start)
     assert env.episode_length_buf.unique().numel() > 4  # worlds no longer in step
+
+
+def test_a_walk_policy_warm_started_from_a_dodge_export_acts_as_it_does_with_the_ball_parked(tmp_path):
+    """train.init_actor: the walk actor (384 inputs) from the published state dodge policy (390):
+    the proprioceptive columns copied, the ball terms folded in at the parked ball; then a critic
+    warm-up leaves the actor unchanged while the critic learns."""
+    from pacman_rl.contract import actor_layout, load_policy
+    from pacman_rl.envs.observations import parked_ball_terms
+    from pacman_rl.envs.walk import WalkEnv
+    from pacman_rl.rl import checkpoint as ckpt
+    from pacman_rl.rl.train import PacmanRunner, rsl_rl_config
+
+    cfg = load_config("walk.yaml", ["device=cpu", "env.num_envs=4", "train.ppo.num_steps_per_env=8",
+                                    "train.ppo.critic_warmup_iterations=2", "train.ppo.init_noise_std=0.3"])
+    env = WalkEnv(cfg)
+    runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=None, device="cpu", cfg=cfg)
+    actor = runner.alg.get_policy()
+    inputs = ckpt.warm_start_actor(actor, "policies/link_cbf_state", env.layout, parked_ball_terms(cfg))
+    assert inputs == 384
+    dodge, _ = load_policy("policies/link_cbf_state/export")
+    x = 0.3 * torch.randn(5, 384, generator=torch.Generator().manual_seed(0))
+    held = parked_ball_terms(cfg)
+    full = torch.cat([x, held["ball_pos_h"].expand(5, 3), held["ball_vel_h"].expand(5, 3)], dim=-1)
+    with torch.no_grad():
+        assert torch.allclose(actor.as_jit()(x), dodge(full), atol=5e-3)
+    before = {k: v.clone() for k, v in actor.state_dict().items() if "normalizer" not in k}
+    critic_before = [p.clone() for p in runner.alg.critic.parameters()]
+    runner.learn(num_learning_iterations=2)
+    after = {k: v for k, v in actor.state_dict().items() if "normalizer" not in k}
+    assert all(torch.equal(before[k], after[k]) for k in before)  # the warm-up moved no actor weight
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, runner.alg.critic.parameters()))
+    runner.learn(num_learning_iterations=1)  # after it, the policy learns
+    assert any(not torch.equal(before[k], v) for k, v in actor.state_dict().items() if k in before)
+    with pytest.raises(ValueError, match="train.init_actor .*share no term"):
+        gimbal = {"gimbal_angle": actor_layout(4, "gimbal")["gimbal_angle"]}
+        ckpt.warm_start_actor(actor, "policies/link_cbf_state", gimbal)

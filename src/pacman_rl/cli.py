@@ -184,9 +184,11 @@ def eval_main(argv=None) -> None:
     ap = _Parser(prog="pacman-eval", description="Controlled dodge benchmark (seeded throws).")
     ap.add_argument("--policy", default=None, help="statue (the default: the statue floor) | zero | PATH/policy.pt")
     ap.add_argument("--grid", default=None, help="runs directory: evaluate every cell of the grid")
-    ap.add_argument("--regime", default=None, choices=["reset", "deployment", "both"],
-                    help="default: both with --grid, else reset (both: only with --grid)")
-    ap.add_argument("--throws", type=_positive_int, default=100)
+    ap.add_argument("--regime", default=None, choices=["reset", "deployment", "walking", "both"],
+                    help="default: both with --grid, else reset (both: reset and deployment, only with --grid; "
+                         "walking: throws at a robot walking on seeded commands)")
+    ap.add_argument("--throws", type=_non_negative_int, default=100,
+                    help="seeded throws (0: the walking regime of a walk policy alone, for its tracking and falls)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--num-envs", type=_positive_int, default=None, help="worlds at once (default: one per throw)")
@@ -195,7 +197,10 @@ def eval_main(argv=None) -> None:
                     help="observation to feed (default: the policy.json's, or state)")
     ap.add_argument("--walk-policy", default=None,
                     help="deployment regime: export of configs/walk.yaml (--grid: default, the latest one under GRID)")
-    ap.add_argument("--rounds", type=_positive_int, default=12, help="deployment regime: throws per world")
+    ap.add_argument("--rounds", type=_positive_int, default=None,
+                    help="throws per world: deployment regime (default 12), walking regime (default 4)")
+    ap.add_argument("--seconds", type=_positive_float, default=20.0,
+                    help="walking regime: how long each world walks, s")
     ap.add_argument("--handover", default="throw", choices=["throw", "station"],
                     help="deployment regime: when the dodge policy takes over (throw: at the throw, from the walk "
                          "policy holding the robot at its station, no blend, the paper's protocol; station: once "
@@ -217,7 +222,8 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
-        from pacman_rl.eval.benchmark import evaluate, run_grid
+        from pacman_rl.eval.benchmark import evaluate
+        from pacman_rl.eval.grid import run_grid
         from pacman_rl.sim.batched import resolve_device
 
         resolve_device(args.device, fix="--device cpu, or --device auto")
@@ -225,23 +231,28 @@ def eval_main(argv=None) -> None:
             raise ValueError("--gimbal-aim is for one --policy: the grid runs each gimbal cell with the aim it was "
                              "trained with (its own row)")
 
+        if args.throws == 0 and args.regime != "walking":
+            raise ValueError("--throws 0 is for the walking regime of a walk policy alone (--regime walking "
+                             "--walk-policy DIR); the other regimes need at least one throw")
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
-                     regimes=regimes, rounds=args.rounds, jobs=args.jobs, ball_source=args.ball_source or "truth",
+                     regimes=regimes, rounds=args.rounds or 12, jobs=args.jobs, ball_source=args.ball_source or "truth",
                      handover=args.handover, walk_policy=args.walk_policy)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
             return
 
         if args.regime == "both":
             raise ValueError("--regime both needs --grid; evaluate one policy with --regime reset or deployment")
-        if args.policy is None:
+        policy = args.policy
+        if policy is None and not (args.regime == "walking" and args.walk_policy):
             print("no --policy: evaluating the statue floor (the frozen default pose); pass --policy "
                   "PATH/policy.pt to evaluate a trained policy", flush=True)
-        result = evaluate(args.policy or "statue", args.throws, args.seed, args.regime or "reset", args.device,
+            policy = "statue"
+        result = evaluate(policy, args.throws, args.seed, args.regime or "reset", args.device,
                           args.num_envs, args.out, args.perception, args.barrier_filter, args.walk_policy,
                           args.rounds, args.record, args.record_throws, args.ball_source, args.handover,
-                          args.gimbal_aim)
+                          args.gimbal_aim, args.seconds)
         print(result.summary())
 
     _run(run, ap.parse_args(argv), interrupted="interrupted (Ctrl-C): no result written")

@@ -368,9 +368,16 @@ class HandoverCfg:
 
     fraction: float = 0.0
     """Share of the thrown-at worlds that are hand-over worlds (0: none, the paper's recipe)."""
-    walk_policy: str = ""
-    """The frozen walk policy: an export of configs/walk.yaml (``policies/walk``, a run directory
-    or its ``export/``); needed when ``fraction`` > 0."""
+    walk_policy: tuple[str, ...] = ()
+    """The frozen walk policies: exports of configs/walk.yaml (``policies/walk``, a run directory
+    or its ``export/``), one or a list (a pool: each hand-over episode draws one of them
+    uniformly, so the policy meets the stances and action histories of several walk policies);
+    needed when ``fraction`` > 0. Keep the walk policy you evaluate with out of it."""
+    wander_fraction: float = 0.0
+    """Share of the hand-over episodes in which the walk policy walks on random velocity commands
+    (``env.walk``'s ranges, a new one every ``env.walk.resample_time``) instead of going home and
+    holding there: the throw then comes mid-gait, at a random command, stance and gait phase (the
+    station of such a world moves to where each throw finds the robot)."""
 
 
 @dataclass
@@ -514,6 +521,10 @@ class PPOCfg:
     """Initial action standard deviation of the Gaussian policy."""
     min_action_std: float = 0.05
     """Floor of the policy's action standard deviation (the release's)."""
+    critic_warmup_iterations: int = 0
+    """A new run's first iterations in which only the critic learns (no policy gradient, no
+    entropy bonus): for an actor warm-started from an export (``train.init_actor``), whose fresh
+    critic would steer its first updates at random. Not counted again on ``--resume``."""
 
 
 @dataclass
@@ -697,6 +708,12 @@ class TrainCfg:
     random_episode_start: bool = True
     """Start every world's first episode at a random fraction of its length, so that time-outs
     (and the resets after them) do not come in step across worlds."""
+    init_actor: str = ""
+    """A new run's actor starts from this export's weights (``policies/<cell>``, a run directory or
+    its ``export/``): its normaliser and MLP, input by input where the two layouts share a term
+    (a walk policy can start from a dodge policy's proprioception; inputs it lacks start at zero
+    weight); the critic and the action noise (``ppo.init_noise_std``) start afresh. Empty: from
+    scratch. Ignored on ``--resume``."""
     ppo: PPOCfg = field(default_factory=PPOCfg)
     sac: SACCfg = field(default_factory=SACCfg)
     amp: AMPCfg = field(default_factory=AMPCfg)
@@ -835,6 +852,8 @@ def _coerce(value: Any, tp: Any, key: str, source: str, evaluation_only: dict | 
         return value
     if origin is tuple:
         args = typing.get_args(tp)
+        if tp == tuple[str, ...] and isinstance(value, str):  # a list of names: one name stands for itself
+            return (value,) if value else ()
         if not isinstance(value, (list, tuple)):
             raise bad
         if len(args) == 2 and args[1] is Ellipsis:  # tuple[T, ...]
@@ -960,7 +979,8 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.home.fraction", 0 <= env.home.fraction <= 1, unit),
         ("env.handover.fraction", 0 <= env.handover.fraction <= 1, unit),
         ("env.handover.fraction", env.handover.fraction == 0 or bool(env.handover.walk_policy),
-         "needs env.handover.walk_policy: the walk policy's export (e.g. policies/walk)"),
+         "needs env.handover.walk_policy: the walk policy's export (e.g. policies/walk), or a list of them"),
+        ("env.handover.wander_fraction", 0 <= env.handover.wander_fraction <= 1, unit),
         ("env.handover.fraction", env.handover.fraction == 0 or (env.task == "dodge" and t.learner != "sac"),
          "needs a dodge cell trained by PPO or DAgger (SAC's replay keeps the policy's own actions, not the "
          "walk policy's)"),

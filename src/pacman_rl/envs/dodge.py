@@ -146,6 +146,15 @@ class DodgeEnv(VecEnv):
         """(N,) hand-over worlds: control steps left in which the policy acts after the last launch."""
         self.walk_acting = torch.zeros(n, dtype=torch.bool, device=dev)
         """(N,) the frozen walk policy acts at the coming step (hand-over worlds between throws)."""
+        self.walk_index = torch.zeros(n, dtype=torch.long, device=dev)
+        """(N,) hand-over worlds: which walk policy of the pool (``env.handover.walk_policy``) this episode has."""
+        self.wander_world = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) hand-over worlds whose walk policy walks on random commands (``env.handover.wander_fraction``)."""
+        self.wander_command = torch.zeros(n, 3, device=dev)
+        self._wander_timer = torch.zeros(n, device=dev)
+        from pacman_rl.envs.walk import command_ranges
+
+        self._wander_range = command_ranges(env.walk, dev)
 
         self.collapse_time = torch.zeros(n, **f32)
         self.reset_qpos = self.sim.default_qpos.expand(n, -1).clone()
@@ -187,8 +196,9 @@ class DodgeEnv(VecEnv):
         """Return ``extras["final_obs"]``: the observation of the state a step ended in, before
         the auto-reset (the worlds it did not reset: the same as the returned observation)."""
         self.observations = Observations(self, amp_features, teacher=bool(cfg.train.distill.teacher))
-        self.walk_policy = self._load_walk_policy() if env.handover.fraction > 0 else None
-        """The frozen walk export of the hand-over worlds (TorchScript on the env's device)."""
+        self.walk_policies = self._load_walk_policies() if env.handover.fraction > 0 else []
+        """The frozen walk exports of the hand-over worlds (TorchScript on the env's device), the pool
+        each hand-over episode draws its walk policy from."""
         self.amp_obs_dim = self.observations.amp_dim if amp_features else None
         self.use_cuda_graph = (cfg.sim.cuda_graph if cuda_graph is None else cuda_graph) and self.sim.device == "cuda"
         self._graph = None
@@ -276,11 +286,14 @@ class DodgeEnv(VecEnv):
         self._obs = self.observations.build(self._state(), everyone)
         return self.get_observations()
 
-    def launch(self, mask: torch.Tensor, throws) -> None:
+    def launch(self, mask: torch.Tensor, throws, lead: bool = False) -> None:
         """Fire ``throws`` (one per world, fields (N, …)) now in the worlds of ``mask`` (host-driven
-        protocols such as the deployment regime; call between steps)."""
+        protocols such as the deployment and walking regimes; call between steps). ``lead``: aim
+        where the robot will be at the planned arrival if it keeps its base velocity (a walking
+        target), else where it is."""
         st = self._state()
-        pos_w, vel_w, aim_w = launch_state(throws, st["pelvis_pos_w"][:, :2], st["yaw"], None, self.physics_dt)
+        lead_vel = st["base_lin_vel_w"][:, :2] if lead else None
+        pos_w, vel_w, aim_w = launch_state(throws, st["pelvis_pos_w"][:, :2], st["yaw"], lead_vel, self.physics_dt)
         self._write_ball(mask, pos_w, vel_w, throws.radius, torch.zeros_like(mask))
         lau = self.launcher
         lau.in_flight |= mask
@@ -302,8 +315,11 @@ class DodgeEnv(VecEnv):
         sim, ix = self.sim, self.sim.index
         actions = self._actions_in
         acting = self.walk_acting.clone()  # the worlds whose action this step is the walk policy's
-        if self.walk_policy is not None:
-            walk = self.walk_policy(self.observations.state_proprio())
+        if self.walk_policies:
+            proprio = self.observations.state_proprio()
+            walk = self.walk_policies[0](proprio)
+            for k, module in enumerate(self.walk_policies[1:], start=1):  # each world its episode's walk policy
+                walk = torch.where((self.walk_index == k).unsqueeze(-1), module(proprio), walk)
             actions = torch.where(acting.unsqueeze(-1), walk, actions)
         self.last_actions.copy_(self.actions)
         self.actions.copy_(actions)
@@ -335,8 +351,12 @@ class DodgeEnv(VecEnv):
         self.link_cbf = self._link_cbf(st, live)
         fire, pos_w, vel_w, radius, park = self.launcher.update(
             st["ball_pos_w"], st["pelvis_pos_w"][:, :2], st["yaw"], st["base_lin_vel_w"][:, :2], self.physics_dt)
-        if self.walk_policy is not None:  # the policy takes each throw from the next step, for the trial window
+        if self.walk_policies:  # the policy takes each throw from the next step, for the trial window
             handed = fire & self.handover_world
+            # a wandering world's station is where its throw found the robot (the station-hold reward)
+            moved = (handed & self.wander_world).unsqueeze(-1)
+            self.home_xy.copy_(torch.where(moved, st["pelvis_pos_w"][:, :2], self.home_xy))
+            self.home_yaw.copy_(torch.where(moved.squeeze(-1), st["yaw"], self.home_yaw))
             self.dodge_steps_left.copy_(torch.where(handed, TRIAL_STEPS, (self.dodge_steps_left - 1).clamp(min=0)))
             # the walk policy's time before the next throw counts from the end of that window
             self.launcher.timer.add_(torch.where(handed, TRIAL_STEPS * self.dt, 0.0))
@@ -359,7 +379,7 @@ class DodgeEnv(VecEnv):
         curve = self._trials(hit, fall & ~nan, fire & ~done, done, live)
         self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done, curve)}
-        if self.walk_policy is not None:
+        if self.walk_policies:
             extras["policy_acted"] = ~acting  # PPO leaves the walk policy's steps out of its policy gradient
             extras["log"]["handover/walk_acting"] = acting.float().mean()
         if self.amp:
@@ -383,20 +403,23 @@ class DodgeEnv(VecEnv):
 
     # ------------------------------------------------------------------ pieces of the step
 
-    def _load_walk_policy(self):
-        """The hand-over worlds' frozen walk export (``env.handover.walk_policy``), checked to be
-        a walk policy of this proprioceptive layout, on the env's device."""
+    def _load_walk_policies(self) -> list:
+        """The hand-over worlds' frozen walk exports (``env.handover.walk_policy``), each checked to
+        be a walk policy of this proprioceptive layout, on the env's device."""
         from pacman_rl.contract import check_policy, load_policy, resolve_export
 
-        path = resolve_export(self.cfg.env.handover.walk_policy, "env.handover.walk_policy")
-        module, meta = load_policy(path)
-        if meta.get("perception") != "none":
-            raise ValueError(f"env.handover.walk_policy {path}: a walk policy has perception 'none', "
-                             f"this one has {meta.get('perception')!r}")
-        check_policy(module, self.observations.state_proprio().shape[-1], str(path), "walk observation")
-        for p in module.parameters():
-            p.requires_grad_(False)
-        return module.to(self.device).eval()
+        modules = []
+        for given in self.cfg.env.handover.walk_policy:
+            path = resolve_export(given, "env.handover.walk_policy")
+            module, meta = load_policy(path)
+            if meta.get("perception") != "none":
+                raise ValueError(f"env.handover.walk_policy {path}: a walk policy has perception 'none', "
+                                 f"this one has {meta.get('perception')!r}")
+            check_policy(module, self.observations.state_proprio().shape[-1], str(path), "walk observation")
+            for p in module.parameters():
+                p.requires_grad_(False)
+            modules.append(module.to(self.device).eval())
+        return modules
 
     def _hold_reset_pose(self) -> None:
         """The statue: every robot coordinate back to its reset pose, at rest (a gimbal keeps
@@ -435,16 +458,33 @@ class DodgeEnv(VecEnv):
         regime's go-to controller writes them). ``tick``: a control step has passed since the last
         call (command timers run; the P-controller has none)."""
         hc = self.cfg.env.home
-        if hc.fraction <= 0 and self.walk_policy is None:
+        if hc.fraction <= 0 and not self.walk_policies:
             return
         st = self._state()
         pos, yaw = st["pelvis_pos_w"][:, :2], st["yaw"]
         cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, hc.kp, hc.kp, self._home_limits, hc.max_lin_vel)
         cmd = torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd))
-        if self.walk_policy is not None:  # the walk policy of a hand-over world: the deploy loop's go-to command
+        if self.walk_policies:  # the walk policy of a hand-over world: the deploy loop's go-to command,
+            # or a wandering world's random command
             walk_cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, limits=self._goto_limits)
+            if self.cfg.env.handover.wander_fraction > 0:
+                self._wander(reset, tick)
+                walk_cmd = torch.where(self.wander_world.unsqueeze(-1), self.wander_command, walk_cmd)
             cmd = torch.where(self.walk_acting.unsqueeze(-1), walk_cmd, cmd)
         self.commands.copy_(cmd)
+
+    def _wander(self, reset: torch.Tensor, tick: bool) -> None:
+        """The random commands of the wandering hand-over worlds: a new one where the episode
+        restarts or the current one has been held its time (``env.walk``: ranges, hold times)."""
+        from pacman_rl.envs.walk import walk_commands
+
+        if tick:
+            self._wander_timer -= self.dt
+        new = reset | (self._wander_timer <= 0.0)
+        cmd, hold = walk_commands(torch.rand(self.num_envs, 5, generator=self.gen, device=self.device),
+                                  self._wander_range, self.cfg.env.walk)
+        self.wander_command.copy_(torch.where(new.unsqueeze(-1), cmd, self.wander_command))
+        self._wander_timer.copy_(torch.where(new, hold, self._wander_timer))
 
     def _trials(self, hit, fall, fire, done, live) -> dict[str, torch.Tensor]:
         """Learning-curve bookkeeping: each throw's trial runs from its launch until a hit, a fall or
@@ -562,9 +602,14 @@ class DodgeEnv(VecEnv):
             s.masked_fill_(mask, 0.0)
         self.launcher.reset(mask)
         thrown_at = ~self.launcher.standing
-        if self.walk_policy is not None:
-            hand = thrown_at & (torch.rand(n, generator=self.gen, device=dev) < env.handover.fraction)
+        if self.walk_policies:
+            u = torch.rand(n, 3, generator=self.gen, device=dev)
+            hand = thrown_at & (u[:, 0] < env.handover.fraction)
             self.handover_world.copy_(torch.where(mask, hand, self.handover_world))
+            pick = (u[:, 1] * len(self.walk_policies)).long().clamp(max=len(self.walk_policies) - 1)
+            self.walk_index.copy_(torch.where(mask, pick, self.walk_index))
+            wander = hand & (u[:, 2] < env.handover.wander_fraction)
+            self.wander_world.copy_(torch.where(mask, wander, self.wander_world))
             self.dodge_steps_left.masked_fill_(mask, 0)
             thrown_at = thrown_at & ~hand  # a hand-over world's walking home is the walk policy's
         home = thrown_at & (torch.rand(n, generator=self.gen, device=dev) < env.home.fraction)

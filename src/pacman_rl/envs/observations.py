@@ -29,6 +29,14 @@ CRITIC_GROUPS = ("actor", "privileged")
 """The groups the critic reads, in order (the actor's inputs first)."""
 
 
+def parked_ball_terms(cfg) -> dict[str, torch.Tensor]:
+    """The state oracle's ball terms with the ball out of play: at rest at ``throws.park_offset``
+    from a robot standing at its home at heading 0 (pelvis at ``base_height_target``). What a
+    walk policy warm-started from a state dodge policy holds those inputs at (``train.init_actor``)."""
+    x, y, z = cfg.env.throws.park_offset
+    return {"ball_pos_h": torch.tensor([x, y, z - cfg.env.base_height_target]), "ball_vel_h": torch.zeros(3)}
+
+
 def term_major_permutation(terms, history: int) -> torch.Tensor:
     """Index map from the (frames × frame size) history, frame-major, to term-major order."""
     nframe = sum(d for _, d in terms)

@@ -20,6 +20,25 @@ WALK_ROWS = ("base_height", "angular_stability", "fall", "joint_acceleration", "
 """The rows of the dodge reward table that also regularise walking."""
 
 
+def command_ranges(cfg, device=None) -> torch.Tensor:
+    """(2, 3) the low and high (vx, vy, ωz) of ``cfg`` (``env.walk``): made once, on the device a
+    captured step draws on (no host copy inside it)."""
+    return torch.tensor([[cfg.lin_vel_x[0], cfg.lin_vel_y[0], cfg.ang_vel_z[0]],
+                         [cfg.lin_vel_x[1], cfg.lin_vel_y[1], cfg.ang_vel_z[1]]], device=device)
+
+
+def walk_commands(u: torch.Tensor, ranges: torch.Tensor, cfg) -> tuple[torch.Tensor, torch.Tensor]:
+    """Velocity commands from uniforms ``u`` (..., 5) in [0, 1): (..., 3) body-frame (vx, vy, ωz)
+    within ``ranges`` (``command_ranges``), zero for a ``cfg.still_fraction`` share (``env.walk``),
+    and (...,) how long each is held (``cfg.resample_time``), s. The walk env, the hand-over worlds
+    that wander (``env.handover.wander_fraction``) and the walking regime draw their commands here."""
+    lo, hi = ranges
+    cmd = lo + (hi - lo) * u[..., :3]
+    cmd = torch.where((u[..., 3] < cfg.still_fraction).unsqueeze(-1), torch.zeros_like(cmd), cmd)
+    t0, t1 = cfg.resample_time
+    return cmd, t0 + (t1 - t0) * u[..., 4]
+
+
 class WalkEnv(DodgeEnv):
     """Track (vx, vy, ωz) commands resampled every few seconds; zero commands mean stand still."""
 
@@ -40,23 +59,17 @@ class WalkEnv(DodgeEnv):
         return out
 
     def _draw_commands(self, mask: torch.Tensor) -> None:
-        w, n = self.cfg.env.walk, self.num_envs
-        u = torch.rand(n, 5, generator=self.gen, device=self.device)
-        lo, hi = self._command_range
-        cmd = lo + (hi - lo) * u[:, :3]
-        cmd = torch.where((u[:, 3] < w.still_fraction).unsqueeze(-1), torch.zeros_like(cmd), cmd)
-        t0, t1 = w.resample_time
+        cmd, hold = walk_commands(torch.rand(self.num_envs, 5, generator=self.gen, device=self.device),
+                                  self._command_range, self.cfg.env.walk)
         self.commands.copy_(torch.where(mask.unsqueeze(-1), cmd, self.commands))
-        self._command_timer.copy_(torch.where(mask, t0 + (t1 - t0) * u[:, 4], self._command_timer))
+        self._command_timer.copy_(torch.where(mask, hold, self._command_timer))
 
     def _update_commands(self, reset: torch.Tensor, tick: bool = True) -> None:
         """A new command where the episode restarts or the current one has run its time
         (``tick``: a control step has passed since the last call)."""
         if self._command_timer is None:  # first call, from __init__ (eager): allocate once
-            w = self.cfg.env.walk
             self._command_timer = torch.zeros(self.num_envs, device=self.device)
-            self._command_range = torch.tensor([[w.lin_vel_x[0], w.lin_vel_y[0], w.ang_vel_z[0]],
-                                                [w.lin_vel_x[1], w.lin_vel_y[1], w.ang_vel_z[1]]], device=self.device)
+            self._command_range = command_ranges(self.cfg.env.walk, self.device)
         if tick:
             self._command_timer -= self.dt
         self._draw_commands(reset | (self._command_timer <= 0.0))

@@ -59,7 +59,7 @@ def measure_aim(aim: str, throws_n: int = 100, seed: int = 0, device: str = "cpu
     """The in-view share of ``aim`` (``oracle`` | ``tracker``) on ``throws_n`` seeded throws (one
     world each), ``overrides`` (``key=value``) applied to the benchmark's env config."""
     from pacman_rl.envs.dodge import DodgeEnv
-    from pacman_rl.eval.benchmark import SETTLE_STEPS, PolicyAdapter, eval_config
+    from pacman_rl.eval.trials import SETTLE_STEPS, PolicyAdapter, eval_config
 
     policy = PolicyAdapter("statue", "gimbal", gimbal_aim=aim)
     cfg = eval_config(policy, throws_n, device, seed, overrides)

@@ -264,3 +264,66 @@ def check_same_cell(path, loaded: dict, cfg) -> None:
             raise ValueError(f"checkpoint {path} was trained with {key} {there[key]!r}, this config has "
                              f"{here[key]!r}: resume it with the config it was trained with (leave out --config "
                              "to take the run's own)")
+
+
+# ---------------------------------------------------------------------------- a warm start
+
+
+def warm_start_actor(actor: torch.nn.Module, export: str | Path, layout: dict,
+                     held: dict[str, torch.Tensor] | None = None) -> int:
+    """Load an export's normaliser and MLP into a new run's ``actor`` (an rsl-rl ``MLPModel`` over
+    the actor ``layout``), matching inputs by term: each term of ``layout`` that the export's
+    layout has with the same size takes its columns of the first layer and its normaliser
+    statistics; the others keep zero weight and a unit normaliser. The export's terms that
+    ``layout`` lacks are held at ``held[term]`` (raw observation values; else at the normaliser's
+    mean): their part of the first layer is folded into its bias, so the new actor acts as the
+    export would with those inputs fixed. Every other weight must have the same shape. Returns how
+    many inputs came from the export."""
+    from pacman_rl.contract import load_policy, resolve_export
+
+    path = resolve_export(export, "train.init_actor")
+    module, meta = load_policy(path)
+    theirs = {k: v.float() for k, v in module.state_dict().items()}
+    mine = actor.state_dict()
+    first = "mlp.0.weight"
+    if first not in theirs or first not in mine:
+        raise ValueError(f"train.init_actor {path}: only an MLP actor warm-starts an MLP actor (no {first})")
+    their_layout = meta.get("layout", {})
+    ours, cols = [], []
+    for term, slot in layout.items():
+        t = their_layout.get(term)
+        if t is not None and t["frames"] * t["dim"] == slot.frames * slot.dim:
+            ours += range(slot.start, slot.stop)
+            cols += range(t["start"], t["start"] + t["frames"] * t["dim"])
+    if not ours:
+        raise ValueError(f"train.init_actor {path}: its inputs share no term with this run's "
+                         f"({', '.join(layout)})")
+    ours_t, cols_t = torch.tensor(ours), torch.tensor(cols)
+    bias = theirs["mlp.0.bias"].clone()
+    for term, t in their_layout.items():
+        if term in layout or term not in (held or {}):
+            continue  # a missing term without a held value sits at its mean: a zero normalised input
+        cut = slice(t["start"], t["start"] + t["frames"] * t["dim"])
+        x = torch.as_tensor(held[term], dtype=torch.float32).reshape(-1).repeat(t["frames"])
+        z = (x - theirs["obs_normalizer._mean"][0, cut]) / theirs["obs_normalizer._std"][0, cut]
+        bias += theirs[first][:, cut] @ z
+    theirs["mlp.0.bias"] = bias
+    new = {}
+    for key, value in mine.items():
+        if key not in theirs:
+            continue  # the action distribution's parameters: afresh
+        w = theirs[key].to(value.device)
+        if key == first:
+            w_new = torch.zeros_like(value)
+            w_new[:, ours_t] = w[:, cols_t].to(value.dtype)
+        elif key.startswith("obs_normalizer.") and value.dim() == 2:
+            w_new = value.clone()
+            w_new[:, ours_t] = w[:, cols_t].to(value.dtype)
+        elif w.shape != value.shape:
+            raise ValueError(f"train.init_actor {path}: actor {key} has shape {tuple(w.shape)} there, "
+                             f"{tuple(value.shape)} here (train.actor_hidden_dims must match)")
+        else:
+            w_new = w.to(value.dtype)
+        new[key] = w_new
+    actor.load_state_dict(new, strict=False)
+    return len(ours)

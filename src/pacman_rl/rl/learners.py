@@ -37,7 +37,7 @@ def _ppo(cfg: Config, env) -> dict:
                  "num_learning_epochs": p.num_learning_epochs, "num_mini_batches": p.num_mini_batches,
                  "clip_param": p.clip_param, "gamma": p.gamma, "lam": p.lam, "entropy_coef": p.entropy_coef,
                  "learning_rate": p.learning_rate, "max_grad_norm": p.max_grad_norm, "desired_kl": p.desired_kl,
-                 "schedule": "adaptive"}
+                 "schedule": "adaptive", "critic_warmup": p.critic_warmup_iterations}
     if env.amp:
         algorithm["amp_cfg"] = amp_config(cfg, env.amp_obs_dim, env.num_envs, cfg.train.num_steps_per_env)
     return {"obs_groups": {"actor": ["actor"], "critic": list(CRITIC_GROUPS)},  # asymmetric actor-critic

@@ -8,6 +8,11 @@ credit: after the returns are computed, the advantages are normalised over the p
 and set to zero on the others, which leaves them out of the surrogate loss. (Their expected
 gradient would be zero anyway, since the outcome did not depend on the sampled action; dropping
 them removes their variance.) Without the flag this is rsl-rl's PPO unchanged.
+
+A critic warm-up (``critic_warmup`` updates, ``train.ppo.critic_warmup_iterations``): the first
+updates of a run train the critic alone (advantages and entropy bonus zeroed, the step size fixed
+at its start value): a warm-started actor (``train.init_actor``) is then not steered by a critic
+that knows nothing yet.
 """
 
 from __future__ import annotations
@@ -20,10 +25,24 @@ from tensordict import TensorDict
 class PacmanPPO(PPO):
     """rsl-rl's PPO with the advantages of other policies' steps zeroed (see the module docstring)."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, critic_warmup: int = 0, **kwargs):
         super().__init__(*args, **kwargs)
         self.acted: torch.Tensor | None = None
         """(T, N, 1) the policy's own action was executed at rollout step t (None: always)."""
+        self.critic_warmup = critic_warmup
+        """Updates left in which only the critic learns (see the module docstring)."""
+
+    def update(self) -> dict:
+        if self.critic_warmup <= 0:
+            return super().update()
+        self.critic_warmup -= 1
+        saved = self.entropy_coef, self.schedule, self.learning_rate
+        self.storage.advantages = torch.zeros_like(self.storage.advantages)  # no policy gradient: a zero surrogate
+        self.entropy_coef, self.schedule = 0.0, "fixed"
+        try:
+            return super().update()
+        finally:
+            self.entropy_coef, self.schedule, self.learning_rate = saved
 
     def process_env_step(self, obs: TensorDict, rewards: torch.Tensor, dones: torch.Tensor,
                          extras: dict) -> dict:

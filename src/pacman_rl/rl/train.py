@@ -245,7 +245,12 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
     if cfg.env.handover.fraction > 0:  # before the env is built: a missing walk export is one line at once
         from pacman_rl.contract import resolve_export
 
-        resolve_export(cfg.env.handover.walk_policy, "env.handover.walk_policy")
+        for walk in cfg.env.handover.walk_policy:
+            resolve_export(walk, "env.handover.walk_policy")
+    if cfg.train.init_actor and loaded is None:
+        from pacman_rl.contract import resolve_export
+
+        resolve_export(cfg.train.init_actor, "train.init_actor")
     if loaded is not None:
         ckpt.check_same_cell(resume_path, loaded, cfg)
         if cfg.train.max_iterations <= loaded["iter"] + 1:
@@ -279,8 +284,17 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
     replay = replay_note(cfg, env)
     if replay:
         _say(replay)
+    if loaded is None and cfg.train.init_actor:
+        from pacman_rl.envs.observations import parked_ball_terms
+
+        inputs = ckpt.warm_start_actor(runner.alg.get_policy(), cfg.train.init_actor, env.layout,
+                                       parked_ball_terms(cfg))
+        _say(f"actor warm-started from {cfg.train.init_actor}: {inputs} of its {env.num_actor_obs} inputs "
+             f"(the critic from scratch, action noise {cfg.train.ppo.init_noise_std})")
     if loaded is not None:
         runner.load(str(resume_path), loaded=loaded)
+        if hasattr(runner.alg, "critic_warmup"):  # the warm-up belongs to a run's first iterations
+            runner.alg.critic_warmup = max(0, runner.alg.critic_warmup - runner.iterations_done)
         _say(f"resumed {resume_path}: {runner.iterations_done} iterations done, "
              f"{runner.logger.tot_timesteps:,} env steps so far")
         dropped = drop_curve_rows_after(out / "curve.csv", runner.iterations_done) if _rank() == 0 else 0
