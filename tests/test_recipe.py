@@ -16,7 +16,7 @@ from rsl_rl.modules import EmpiricalNormalization
 from pacman_rl.config import ThrowCfg, load_config
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.envs.launcher import Throws
-from pacman_rl.envs.perception import FRAME_H, FRAME_W, clutter_frames, normalize_depth, randomize_depth
+from pacman_rl.envs.perception import FRAME_H, FRAME_W, Clutter, normalize_depth, randomize_depth
 from pacman_rl.robot import g1
 from pacman_rl.switch import goto_command
 
@@ -201,7 +201,7 @@ def test_pushes_bias_friction_com_and_noise():
                                                            clean.observations.frame(clean._state()))
 
 
-def test_depth_offset_is_coherent_and_clutter_is_static():
+def test_depth_offset_is_coherent():
     base = load_config("base.yaml").env.camera
     import dataclasses
 
@@ -212,20 +212,69 @@ def test_depth_offset_is_coherent_and_clutter_is_static():
     shift = (out - clean)[:, 3:6, 6:9].reshape(8, -1)
     assert (shift == shift[:, :1]).all() and shift.abs().max() <= 0.15  # one offset per frame
     assert shift[:, 0].std() > 0.03 and (out[:, 0] == 5.0).all()
-    blobs = clutter_frames(4000, base, torch.Generator().manual_seed(0), "cpu")
-    has = (blobs < 5.0).flatten(1).any(-1)
-    assert abs(has.float().mean().item() - 0.6) < 0.03
-    size = (blobs < 5.0).flatten(1).sum(-1)[has]
-    assert size.min() >= 1 and size.max() <= 9
-    depth = blobs[blobs < 5.0]
-    assert depth.min() >= 0.5 and depth.max() <= 4.5
-    # in the env: the same blob in every frame of an episode, a new one after a reset
-    env = DodgeEnv(cpu_config(8, "env.perception=fixed_camera", "env.throws.standing_fraction=1.0"), freeze_robot=True)
-    first = env.perception.clutter.clone()
+
+
+def test_clutter_statistics_of_spec_5():
+    """Up to 3 blobs in 60 % of the worlds, each present with probability 0.5, centred uniformly
+    (the centre lane too), half-sizes 4–12 % of the frame, depths 0.1–0.9 normalised."""
+    cfg = load_config("base.yaml").env.camera
+    n = 20000
+    clutter = Clutter(n, cfg, 54.0, torch.Generator().manual_seed(0), "cpu")
+    clutter.reset(torch.ones(n, dtype=torch.bool))
+    blobs = clutter.present.sum(-1).float()
+    assert abs(blobs.mean().item() - 0.6 * 3 * 0.5) < 0.03
+    assert abs((blobs > 0).float().mean().item() - 0.6 * (1 - 0.5**3)) < 0.015
+    assert blobs.max() == 3
+    size = torch.tensor([FRAME_W, FRAME_H], dtype=torch.float32)
+    frac = clutter.half[clutter.present] / size
+    assert frac.min() >= 0.04 and frac.max() <= 0.12 and abs(frac.mean().item() - 0.08) < 0.002
+    centre = clutter.centre[clutter.present] / size
+    assert centre.min() >= 0 and centre.max() < 1 and (centre.mean(0) - 0.5).abs().max() < 0.01
+    norm = (clutter.depth[clutter.present] - cfg.near) / (cfg.far - cfg.near)
+    assert norm.min() >= 0.1 - 1e-4 and norm.max() <= 0.9 + 1e-4
+    frame = clutter.frame()
+    assert ((frame < cfg.far).flatten(1).any(-1).float().mean() - 0.5).abs() < 0.1  # most cluttered worlds show it
+    assert (frame[:, 4, 7:9] < cfg.far).any()  # the centre lane is cluttered too
+
+
+def test_clutter_wobbles_within_its_bounds_as_its_geometry_says():
+    cfg = load_config("base.yaml").env.camera
+    n = 400
+    clutter = Clutter(n, cfg, 54.0, torch.Generator().manual_seed(1), "cpu")
+    clutter.reset(torch.ones(n, dtype=torch.bool))
+    clutter.step()
+    first_lateral, first_depth = clutter.shift.clone(), clutter.dz.clone()
+    assert abs(first_lateral.std().item() - 0.1) < 0.01 and abs(first_depth.std().item() - 0.03) < 0.003
+    for _ in range(400):
+        clutter.step()
+    assert clutter.shift.abs().max() <= 1.0 and clutter.dz.abs().max() <= 0.2
+    assert clutter.shift.abs().max() > 0.9 and clutter.dz.abs().max() > 0.18  # the walks reach their bounds
+    # one blob at 2 m, 0.5 m to the right and 0.25 m up: the image moves by focal × shift / depth pixels
+    one = Clutter(1, cfg, 54.0, torch.Generator().manual_seed(2), "cpu")
+    one.present[:] = False
+    one.present[0, 0] = True
+    one.centre[0, 0] = torch.tensor([8.0, 4.5])
+    one.half[0, 0] = torch.tensor([0.6, 0.6])
+    one.depth[0, 0] = 2.0
+    before = (one.frame()[0] < cfg.far).nonzero().float().mean(0)  # (row, column)
+    one.shift[0, 0] = torch.tensor([0.5, 0.25])
+    after = (one.frame()[0] < cfg.far).nonzero().float().mean(0)
+    focal = 4.5 / math.tan(math.radians(27.0))
+    assert torch.allclose(after - before, torch.tensor([-0.25 * focal / 2.0, 0.5 * focal / 2.0]), atol=0.51)
+
+
+def test_clutter_in_the_env_moves_every_step_and_is_new_after_a_reset():
+    env = DodgeEnv(cpu_config(8, "env.perception=fixed_camera", "env.throws.standing_fraction=1.0",
+                              "env.camera.clutter_fraction=1.0"), freeze_robot=True)
+    clutter = env.perception.clutter
+    assert clutter.present.any()
+    first, depth = clutter.shift.clone(), clutter.depth.clone()
     env.step(_zero(env))
-    assert torch.equal(env.perception.clutter, first) and (first < 5.0).any()
+    assert not torch.equal(clutter.shift, first) and torch.equal(clutter.depth, depth)  # wobbles, same blobs
     env.perception.update(torch.ones(8, dtype=torch.bool), env.launcher.in_flight)
-    assert not torch.equal(env.perception.clutter, first)
+    assert not torch.equal(clutter.depth, depth)  # new blobs after a reset
+    seen = env.get_observations()["actor"][:, env.layout["depth"].start:]
+    assert (seen < 1.0).any()  # the blobs are in the observation
 
 
 # ---------------------------------------------------------------------------- 7. Joint-CBF gate

@@ -150,12 +150,26 @@ class PerceptionCfg:
     edge_flicker: float = 0.15
     """Probability per pixel bordering the ball that it flips to the ball's depth."""
     clutter_fraction: float = 0.6
-    """Share of worlds whose frames carry a static clutter blob (a false segment that does not
-    move) for the whole episode."""
-    clutter_size: tuple[int, int] = (1, 3)
-    """Clutter blob side length range, pixels of the 16 × 9 frame."""
-    clutter_depth: Range = (0.5, 4.5)
-    """Clutter blob depth range, m."""
+    """Share of worlds whose frames carry clutter (false segments) for the episode (SPEC §5)."""
+    clutter_blobs: int = 3
+    """Clutter blobs a cluttered world may have (each present with ``clutter_chance``)."""
+    clutter_chance: float = 0.5
+    """Probability that each of a cluttered world's blobs is present."""
+    clutter_half_size: Range = (0.04, 0.12)
+    """A blob's half-height and half-width (each drawn apart) as a fraction of the frame's
+    height and width; its centre is uniform over the frame (the centre lane too)."""
+    clutter_depth: Range = (0.59, 4.51)
+    """A blob's depth, m (normalised 0.1–0.9 of the near–far span)."""
+    clutter_lateral_walk: float = 0.1
+    """Each control step a blob moves across the view by a Gaussian step of this σ per image axis,
+    in metres at its depth (mapped to pixels through its depth and the field of view), as a
+    world-fixed object does when the robot moves, m."""
+    clutter_lateral_bound: float = 1.0
+    """… and stays within ± this of where it appeared, m."""
+    clutter_depth_walk: float = 0.03
+    """Each control step a blob's depth moves by a Gaussian step of this σ, m …"""
+    clutter_depth_bound: float = 0.2
+    """… and stays within ± this of its first depth, m (a wobble, never a looming collapse)."""
 
 
 @dataclass
@@ -744,6 +758,8 @@ MOVED_KEYS = {
     **{f"train.amp_{k}": f"train.amp.{k}" for k in ("task_share", "learning_rate", "hidden_dims", "weight_decay",
                                                      "grad_penalty", "replay_size", "num_batches")},
     "train.amp_pairs_per_env": "train.amp.pairs_per_step (pairs_per_env / 24)",
+    "env.camera.clutter_size": "env.camera.clutter_half_size (fractions of the frame; the clutter of SPEC §5: up "
+                               "to env.camera.clutter_blobs blobs that wobble)",
 }
 """Keys of the flat ``train`` section before the learners got their own sections (rsl-rl 6.1):
 an old key stops with one line naming its new place."""
@@ -946,7 +962,13 @@ def _check_ranges(cfg: Config, source_of) -> None:
          len(env.camera.frame_offsets) >= 1 and all(o >= 0 for o in env.camera.frame_offsets),
          "must be a non-empty list of offsets ≥ 0"),
         ("env.camera.clutter_fraction", 0 <= env.camera.clutter_fraction <= 1, unit),
-        ("env.camera.clutter_size", env.camera.clutter_size[0] >= 1, "must be a pair of sizes ≥ 1"),
+        ("env.camera.clutter_blobs", env.camera.clutter_blobs >= 0, "must be ≥ 0"),
+        ("env.camera.clutter_chance", 0 <= env.camera.clutter_chance <= 1, unit),
+        ("env.camera.clutter_half_size", 0 < env.camera.clutter_half_size[0] <= env.camera.clutter_half_size[1],
+         "must be a pair 0 < low ≤ high (fractions of the frame)"),
+        ("env.camera.clutter_lateral_bound", env.camera.clutter_lateral_bound >= 0
+         and env.camera.clutter_depth_bound >= 0 and env.camera.clutter_lateral_walk >= 0
+         and env.camera.clutter_depth_walk >= 0, "must be ≥ 0, as must every clutter walk and bound"),
         ("env.estimator.supersample", env.estimator.supersample >= 1, at_least_1),
         ("env.estimator.far", env.estimator.far > env.estimator.near > 0.0, "must be > env.estimator.near > 0"),
         ("env.estimator.ball_radius", env.estimator.ball_radius > 0, positive),

@@ -13,6 +13,8 @@ perception node so both build the same frame.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import mujoco_warp as mjw
 import torch
@@ -85,26 +87,76 @@ def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: to
     return out
 
 
-def clutter_frames(n: int, cfg: PerceptionCfg, gen: torch.Generator, device) -> torch.Tensor:
-    """(n, 9, 16) static clutter, metres: in ``clutter_fraction`` of the worlds one rectangular
-    blob (sides of ``clutter_size`` pixels, at one depth of ``clutter_depth``) at a random place;
-    the far plane everywhere else. A false segment that does not move, which the policy must
-    learn to ignore; drawn per episode."""
-    u = torch.rand(n, 6, generator=gen, device=device)
-    lo, hi = cfg.clutter_size
-    w = (lo + (u[:, 0] * (hi - lo + 1)).floor()).clamp(max=hi)
-    h = (lo + (u[:, 1] * (hi - lo + 1)).floor()).clamp(max=hi)
-    x0 = (u[:, 2] * (FRAME_W - w + 1)).floor()
-    y0 = (u[:, 3] * (FRAME_H - h + 1)).floor()
-    d0, d1 = cfg.clutter_depth
-    depth = d0 + (d1 - d0) * u[:, 4]
-    present = u[:, 5] < cfg.clutter_fraction
-    xs = torch.arange(FRAME_W, device=device).view(1, 1, -1)
-    ys = torch.arange(FRAME_H, device=device).view(1, -1, 1)
-    col = lambda v: v.view(-1, 1, 1)  # noqa: E731
-    inside = (xs >= col(x0)) & (xs < col(x0 + w)) & (ys >= col(y0)) & (ys < col(y0 + h)) & col(present)
-    return torch.where(inside, col(depth).expand(-1, FRAME_H, FRAME_W),
-                       torch.full_like(inside, cfg.far, dtype=torch.float32))
+class Clutter:
+    """False segments in the masked depth of N worlds (SPEC §5; training randomisation): in
+    ``clutter_fraction`` of the worlds up to ``clutter_blobs`` rectangles, each present with
+    ``clutter_chance``, centred uniformly over the frame, half-sizes of ``clutter_half_size`` of
+    its height and width, at a depth of ``clutter_depth``. Drawn per episode (``reset``), they
+    wobble every control step (``step``) as a world-fixed object does when the robot moves: a
+    lateral random walk in metres at the blob's depth, mapped to pixels through that depth and the
+    field of view, and a depth random walk, each bounded (``clutter_*_walk``, ``clutter_*_bound``).
+    ``frame`` is the (N, 9, 16) clutter depth, metres (the far plane where none)."""
+
+    def __init__(self, n: int, cfg: PerceptionCfg, fovy: float, gen: torch.Generator, device):
+        b = cfg.clutter_blobs
+        self.cfg, self.gen, self.device = cfg, gen, device
+        self.focal = 0.5 * FRAME_H / math.tan(math.radians(fovy) / 2)  # pixels, both axes
+        self.present = torch.zeros(n, b, dtype=torch.bool, device=device)
+        self.centre = torch.zeros(n, b, 2, device=device)
+        """(N, B, 2) where each blob appeared: (column, row), continuous pixels."""
+        self.half = torch.zeros(n, b, 2, device=device)
+        """(N, B, 2) half-width and half-height, pixels."""
+        self.depth = torch.zeros(n, b, device=device)
+        """(N, B) the depth each blob appeared at, m."""
+        self.shift = torch.zeros(n, b, 2, device=device)
+        """(N, B, 2) its lateral walk so far (right, up), m at its depth."""
+        self.dz = torch.zeros(n, b, device=device)
+        """(N, B) its depth walk so far, m."""
+        self._xs = torch.arange(FRAME_W, device=device).view(1, 1, 1, -1) + 0.5
+        self._ys = torch.arange(FRAME_H, device=device).view(1, 1, -1, 1) + 0.5
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """New blobs for the worlds of ``mask`` (N,) bool."""
+        c, (n, b) = self.cfg, self.present.shape
+        u = torch.rand(n, b, 7, generator=self.gen, device=self.device)
+        world = torch.rand(n, 1, generator=self.gen, device=self.device) < c.clutter_fraction
+        present = world & (u[..., 0] < c.clutter_chance)
+        size = torch.tensor([FRAME_W, FRAME_H], device=self.device, dtype=torch.float32)
+        lo, hi = c.clutter_half_size
+        d0, d1 = c.clutter_depth
+        m, m2 = mask.view(-1, 1), mask.view(-1, 1, 1)
+        self.present.copy_(torch.where(m, present, self.present))
+        self.centre.copy_(torch.where(m2, u[..., 1:3] * size, self.centre))
+        self.half.copy_(torch.where(m2, (lo + (hi - lo) * u[..., 3:5]) * size, self.half))
+        self.depth.copy_(torch.where(m, d0 + (d1 - d0) * u[..., 5], self.depth))
+        self.shift.masked_fill_(m2, 0.0)
+        self.dz.masked_fill_(m, 0.0)
+
+    def step(self) -> None:
+        """One control step of every blob's wobble."""
+        c = self.cfg
+        noise = torch.randn(*self.shift.shape[:2], 3, generator=self.gen, device=self.device)
+        self.shift.copy_((self.shift + c.clutter_lateral_walk * noise[..., :2]).clamp(-c.clutter_lateral_bound,
+                                                                                       c.clutter_lateral_bound))
+        self.dz.copy_((self.dz + c.clutter_depth_walk * noise[..., 2]).clamp(-c.clutter_depth_bound,
+                                                                             c.clutter_depth_bound))
+
+    def now(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each blob's (centre (N, B, 2) pixels, half-size (N, B, 2) pixels, depth (N, B) m) now."""
+        depth = (self.depth + self.dz).clamp(self.cfg.near + 1e-3, self.cfg.far - 1e-3)
+        shift_px = self.shift * (self.focal / depth).unsqueeze(-1)
+        centre = self.centre + torch.stack([shift_px[..., 0], -shift_px[..., 1]], dim=-1)  # image rows go down
+        return centre, self.half, depth
+
+    def frame(self) -> torch.Tensor:
+        """(N, 9, 16) the nearest blob's depth at each pixel centre it covers, m; far elsewhere."""
+        centre, half, depth = self.now()
+        col = lambda t: t.unsqueeze(-1).unsqueeze(-1)  # noqa: E731  (N, B) → (N, B, 1, 1)
+        inside = (((self._xs - col(centre[..., 0])).abs() <= col(half[..., 0]))
+                  & ((self._ys - col(centre[..., 1])).abs() <= col(half[..., 1])) & col(self.present))
+        blob = torch.where(inside, col(depth), torch.full_like(inside, self.cfg.far, dtype=depth.dtype))
+        return blob.amin(dim=1) if blob.shape[1] else torch.full((depth.shape[0], FRAME_H, FRAME_W), self.cfg.far,
+                                                                 device=self.device)
 
 
 class FrameStack:
@@ -194,8 +246,8 @@ class Perception:
             self.stack = FrameStack(n, cfg.camera.frame_offsets, FRAME_SIZE, sim.torch_device)
             self.frame_m = torch.full((n, FRAME_H, FRAME_W), cfg.camera.far, device=sim.torch_device)
             """(N, 9, 16) the latest clean masked depth, metres."""
-            self.clutter = torch.full_like(self.frame_m, cfg.camera.far)
-            """(N, 9, 16) this episode's static clutter, metres (far where none; training only)."""
+            self.clutter = Clutter(n, cfg.camera, sim_cfg.camera_fovy, gen, sim.torch_device)
+            """The false segments of the training randomisation (``env.camera.clutter_*``)."""
         if self.mode == "gimbal":
             if sim.index.gimbal_qpos is None:
                 raise ValueError("perception=gimbal needs the scene built with gimbal=True")
@@ -251,10 +303,12 @@ class Perception:
         self.visible.copy_(torch.where(fresh.view(-1), (clean < self.cfg.far).flatten(1).any(-1), self.visible))
         seen = clean
         if self.randomize:
-            if self.cfg.clutter_fraction > 0:
-                fresh = clutter_frames(clean.shape[0], self.cfg, self.gen, clean.device)
-                self.clutter.copy_(torch.where(reset.view(-1, 1, 1), fresh, self.clutter))
-            seen = torch.minimum(randomize_depth(clean, self.cfg.far, self.cfg, self.gen), self.clutter)
+            seen = randomize_depth(clean, self.cfg.far, self.cfg, self.gen)
+            if self.cfg.clutter_fraction > 0 and self.cfg.clutter_blobs > 0:
+                if advance:
+                    self.clutter.step()
+                self.clutter.reset(reset)
+                seen = torch.minimum(seen, self.clutter.frame())
         frame = normalize_depth(seen, self.cfg.near, self.cfg.far).reshape(clean.shape[0], -1)
         self.stack.push(frame, reset, advance)
 
