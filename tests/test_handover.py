@@ -184,7 +184,8 @@ def test_a_throw_after_a_recovery_fall_is_a_respawn_throw_and_the_handover_figur
     split = result.split()
     assert split["handover"] == (1, 1) and split["respawn"] == (2, 2)
     line = result.summary()
-    assert "| hand-over 1/1 = 100.0%" in line and "| respawn 2/2" in line and "| recovery falls 1" in line
+    assert "| hand-over 1/1 = 100.0% [20.7, 100.0] (UP 0/0 DOWN 1/1)" in line and "| respawn 2/2" in line
+    assert "| recovery falls 1" in line
     assert result.record()["split"]["handover"] == {"successes": 1, "throws": 1}
 
 

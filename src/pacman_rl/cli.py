@@ -219,6 +219,9 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--gimbal-aim", default=None, choices=["oracle", "tracker"],
                     help="a gimbal policy's aim: the true ball (oracle) or the estimate from the gimbal camera's own "
                          "depth (tracker); default: the one it was trained with (policy.json)")
+    ap.add_argument("--camera-noise", default="off", choices=["off", "train"],
+                    help="a camera policy's depth: clean (off, the paper's benchmark) or with the training's "
+                         "randomisation (train: dropout, depth noise, edge flicker, wobbling clutter; seeded)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
@@ -252,7 +255,7 @@ def eval_main(argv=None) -> None:
         result = evaluate(policy, args.throws, args.seed, args.regime or "reset", args.device,
                           args.num_envs, args.out, args.perception, args.barrier_filter, args.walk_policy,
                           args.rounds, args.record, args.record_throws, args.ball_source, args.handover,
-                          args.gimbal_aim, args.seconds)
+                          args.gimbal_aim, args.seconds, args.camera_noise)
         print(result.summary())
 
     _run(run, ap.parse_args(argv), interrupted="interrupted (Ctrl-C): no result written")

@@ -18,6 +18,17 @@ from pacman_rl.eval.trials import PolicyAdapter, Result
 from pacman_rl.eval.walking import run_walking_regime, walking_record, walking_worlds
 
 REGIMES = ("reset", "deployment", "walking")
+CAMERA_NOISE = ("off", "train")
+"""What the depth camera's randomisation is in an evaluation: ``off`` (clean frames, the paper's
+benchmark) or ``train`` (the training's: dropout, depth noise, edge flicker, the wobbling
+clutter; seeded by the sweep's seed)."""
+
+
+def camera_overrides(camera_noise: str) -> tuple[str, ...]:
+    """The env-config overrides of ``--camera-noise``."""
+    if camera_noise not in CAMERA_NOISE:
+        raise ValueError(f"--camera-noise {camera_noise!r}: expected one of {', '.join(CAMERA_NOISE)}")
+    return ("env.camera.randomize=true",) if camera_noise == "train" else ()
 DEFAULT_ROUNDS = {"deployment": 12, "walking": 4}
 """Throws per world where a regime fires several (``--rounds``)."""
 WALK_ONLY_WORLDS = 64
@@ -64,12 +75,14 @@ def evaluate(policy_spec: str | None, throws_n: int = 100, seed: int = 0, regime
              perception: str | None = None, barrier_filter: bool = False, walk_policy: str | None = None,
              rounds: int | None = None, record: str | None = None, record_throws: int = 4,
              ball_source: str | None = None, handover: str = "throw", gimbal_aim: str | None = None,
-             seconds: float = 20.0) -> Result:
+             seconds: float = 20.0, camera_noise: str = "off", overrides=()) -> Result:
     """One policy on ``throws_n`` seeded throws in ``regime`` (``reset``, ``deployment``: with
     ``walk_policy`` between throws; ``walking``: throws at a robot walking on seeded commands, with
     or without ``walk_policy``, or ``walk_policy`` alone and no throws); ``ball_source`` and
     ``gimbal_aim`` default to what the policy was trained with (``policy.json``), else truth and
-    the oracle."""
+    the oracle. ``camera_noise`` (``CAMERA_NOISE``): ``train`` turns the depth camera's training
+    randomisation on (seeded by ``seed``: reproducible); ``overrides`` (``key=value``) go on the
+    benchmark's env config after it."""
     if num_envs is not None and num_envs < 1:
         raise ValueError(f"--num-envs must be ≥ 1, got {num_envs}")
     if regime not in REGIMES:
@@ -77,16 +90,18 @@ def evaluate(policy_spec: str | None, throws_n: int = 100, seed: int = 0, regime
     policy = dodge_adapter(policy_spec, perception, barrier_filter, ball_source, gimbal_aim) if policy_spec else None
     walk = walk_adapter(walk_policy) if walk_policy else None
     rounds = rounds or DEFAULT_ROUNDS.get(regime, 1)
+    overrides = (*camera_overrides(camera_noise), *overrides)
     if regime == "walking":
         worlds = num_envs or (walking_worlds(throws_n, rounds) if throws_n else WALK_ONLY_WORLDS)
-        result = run_walking_regime(policy, walk, worlds, rounds if throws_n else 0, seconds, device, seed)
+        result = run_walking_regime(policy, walk, worlds, rounds if throws_n else 0, seconds, device, seed,
+                                    overrides=overrides)
     elif policy is None:
         raise ValueError(f"the {regime} regime needs a dodge policy (--policy)")
     elif regime == "deployment":
         if walk is None:
             raise ValueError("--regime deployment needs --walk-policy (an export of configs/walk.yaml)")
         result = run_deployment_regime(policy, walk, deployment_worlds(throws_n, rounds), rounds, device, seed,
-                                       handover=handover)
+                                       handover=handover, overrides=overrides)
     else:
         from pacman_rl.viz.record import ClearanceTrace, RerunRecorder, chain
 
@@ -98,7 +113,8 @@ def evaluate(policy_spec: str | None, throws_n: int = 100, seed: int = 0, regime
 
             recorder = RerunRecorder(record, list(range(min(record_throws, throws_n))),
                                      build_model(gimbal=policy.perception == "gimbal"))
-        result = run_reset_regime(policy, throws, device, num_envs, seed, on_step=chain(trace, recorder))
+        result = run_reset_regime(policy, throws, device, num_envs, seed, on_step=chain(trace, recorder),
+                                  overrides=overrides)
         if trace is not None:
             Path(out).mkdir(parents=True, exist_ok=True)
             trace.plot(Path(out) / "barrier_trace.png", result.hits[: len(trace.rows[0])], 0.02,
@@ -109,6 +125,7 @@ def evaluate(policy_spec: str | None, throws_n: int = 100, seed: int = 0, regime
         record_args = (result.extra["worlds"], rounds if throws_n else 0, seconds) if regime == "walking" else ()
         (out_dir / "throws.json").write_text(json.dumps(throws_record(regime, throws_n, seed, rounds, *record_args)))
         payload = {"policy": policy_spec, "regime": regime, "seed": seed, "throws": result.n,
+                   "camera_noise": camera_noise, **({"overrides": list(overrides)} if overrides else {}),
                    **({"perception": policy.perception, "barrier_filter": barrier_filter,
                        "ball_source": policy.ball_source,
                        "gimbal_aim": policy.gimbal_aim if policy.perception == "gimbal" else None} if policy else {}),

@@ -51,7 +51,7 @@ def walk_input_dim(cfg) -> int:
 
 def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int, rounds: int = 12,
                           device: str = "auto", seed: int = 0, walk_max_steps: int = WALK_MAX_STEPS,
-                          log: list | None = None, handover: str = "throw") -> Result:
+                          log: list | None = None, handover: str = "throw", overrides=()) -> Result:
     """SPEC §10 deployment protocol: per world, ``rounds`` throws alternating UP/DOWN, each with a
     120-step trial, the walk ↔ dodge switch of the deploy loop (``switch.ModeSwitch``) deciding who
     acts: the throw has passed 0.5 s after the trial window, then the walk policy walks the robot
@@ -63,11 +63,12 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     it is a ``respawn`` throw (as is each world's first), the others ``handover`` throws. Trial
     outcomes per throw; falls outside trials counted apart (``recovery_falls``). ``log``: where
     given, one ``(ball_live, pos_xy, yaw, mode, acted)`` tuple of world 0 is appended per step: the
-    switch's inputs and output, and the dodge policy's weight in the executed action."""
+    switch's inputs and output, and the dodge policy's weight in the executed action. ``overrides``
+    (``key=value``) on the benchmark's env config."""
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.switch import DODGE, PASSED_S, WALK, ModeSwitch
 
-    cfg = eval_config(dodge, worlds, device, seed)
+    cfg = eval_config(dodge, worlds, device, seed, overrides)
     cfg.env.throws.standing_fraction = 1.0  # no timer throws: the protocol fires them
     cfg.env.episode_length_s = 1e6
     env = DodgeEnv(cfg, cuda_graph=False)

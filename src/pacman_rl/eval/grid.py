@@ -182,11 +182,11 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
                 fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0),
                 handover=res.extra.get("handover", ""),
                 walk_policy=walk_path if entry["regime"] == "deployment" else "",
-                **{f"{part.lower()}_{what}": split.get(part, (0, 0))[i] for part in SPLIT_COLUMNS
+                **{f"{part.lower().replace(' ', '_')}_{what}": split.get(part, (0, 0))[i] for part in SPLIT_COLUMNS
                    for i, what in enumerate(("successes", "throws"))})
 
 
-SPLIT_COLUMNS = ("UP", "DOWN", "handover", "respawn")
+SPLIT_COLUMNS = ("UP", "DOWN", "handover", "handover UP", "handover DOWN", "respawn")
 """The parts of each row's throws that ``results.csv`` gives apart (successes and throws of each):
 the threats, and in the deployment regime how each trial began (``trials.START_KINDS``)."""
 
@@ -268,13 +268,15 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
             lines += ["", "Deployment throws by how they began (hand-over: the walk policy kept the robot until the "
                       "throw; respawn: the robot had just been put at its station, a world's first throw or the one "
                       "after a fall) and by threat:", "",
-                      "| cell | hand-over [95 % Wilson] | respawn | UP | DOWN |", "|---|---|---|---|---|"]
+                      "| cell | hand-over [95 % Wilson] | hand-over UP | hand-over DOWN | respawn | UP | DOWN |",
+                      "|---|---|---|---|---|---|---|"]
             for r in split:
                 s, n = r["handover_successes"], r["handover_throws"]
                 lo, hi = wilson_interval(s, n)
+                parts = " | ".join(f"{r[k + '_successes']}/{r[k + '_throws']}"
+                                   for k in ("handover_up", "handover_down", "respawn", "up", "down"))
                 lines.append(f"| {name(r)} | {s}/{n} = {100 * s / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | "
-                             f"{r['respawn_successes']}/{r['respawn_throws']} | {r['up_successes']}/{r['up_throws']} | "
-                             f"{r['down_successes']}/{r['down_throws']} |")
+                             f"{parts} |")
     return "\n".join(lines) + "\n"
 
 

@@ -15,8 +15,9 @@ from pacman_rl.eval.trials import SETTLE_STEPS, PolicyAdapter, Progress, Result,
 
 
 def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto", num_envs: int | None = None,
-                     seed: int = 0, on_step=None) -> Result:
-    """One throw per world from a clean stand; ``num_envs`` worlds at a time (default: all throws)."""
+                     seed: int = 0, on_step=None, overrides=()) -> Result:
+    """One throw per world from a clean stand; ``num_envs`` worlds at a time (default: all throws);
+    ``overrides`` (``key=value``) on the benchmark's env config (``trials.eval_config``)."""
     from pacman_rl.envs.dodge import DodgeEnv
 
     n = len(throws)
@@ -28,7 +29,7 @@ def run_reset_regime(policy: PolicyAdapter, throws: Throws, device: str = "auto"
     for start in range(0, n, batch):
         idx = torch.arange(start, min(start + batch, n))
         if env is None or len(idx) != env.num_envs:
-            env = DodgeEnv(eval_config(policy, len(idx), device, seed), freeze_robot=policy.freeze)
+            env = DodgeEnv(eval_config(policy, len(idx), device, seed, overrides), freeze_robot=policy.freeze)
             policy.check_input(env.num_actor_obs)
         part = throws.index(idx.unsqueeze(1))
         env.set_throw_schedule(part, torch.full((len(idx), 1), SETTLE_STEPS * env.dt))

@@ -90,8 +90,9 @@ class Result:
         return [not (h or f) for h, f in zip(self.hits, self.falls)]
 
     def split(self) -> dict[str, tuple[int, int]]:
-        """(successes, throws) of each recorded part: ``UP`` and ``DOWN``, and each start kind
-        that occurs (e.g. ``handover`` and ``respawn``)."""
+        """(successes, throws) of each recorded part: ``UP`` and ``DOWN``, each start kind that
+        occurs (e.g. ``handover`` and ``respawn``), and the hand-over throws' ``handover UP`` and
+        ``handover DOWN``."""
         parts: dict[str, tuple[int, int]] = {}
         ok = self.outcomes()
 
@@ -105,6 +106,9 @@ class Result:
             for kind in START_KINDS:
                 if kind in self.starts:
                     count(kind, [s == kind for s in self.starts])
+                    if self.up is not None and kind == "handover":
+                        count(f"{kind} UP", [s == kind and u for s, u in zip(self.starts, self.up)])
+                        count(f"{kind} DOWN", [s == kind and not u for s, u in zip(self.starts, self.up)])
         return parts
 
     def summary(self) -> str:
@@ -114,7 +118,8 @@ class Result:
         line = f"success {rate_line(self.successes, self.n)} falls {sum(self.falls)}" if self.n else "no throws"
         parts = self.split()
         if "handover" in parts:
-            line += f" | hand-over {rate_line(*parts['handover'])}"
+            (su, nu), (sd, nd) = parts["handover UP"], parts["handover DOWN"]
+            line += f" | hand-over {rate_line(*parts['handover'])} (UP {su}/{nu} DOWN {sd}/{nd})"
         line += "".join(f" | {kind} {parts[kind][0]}/{parts[kind][1]}" for kind in START_KINDS
                         if kind != "handover" and kind in parts and "handover" in parts)
         if "UP" in parts:

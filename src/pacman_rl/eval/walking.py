@@ -111,11 +111,12 @@ def walking_worlds(throws_n: int, rounds: int) -> int:
 
 def run_walking_regime(dodge: PolicyAdapter | None, walk: PolicyAdapter | None, worlds: int, rounds: int = 4,
                        seconds: float = 20.0, device: str = "auto", seed: int = 0,
-                       log: list | None = None) -> Result:
+                       log: list | None = None, overrides=()) -> Result:
     """Run the walking regime (see the module docstring) in ``worlds`` worlds of ``seconds``, with
     ``rounds`` throws each: ``dodge`` and ``walk`` both given: two-policy; ``dodge`` alone: single;
     ``walk`` alone (``rounds`` 0): walk. ``log``: where given, one ``(step, command, base velocity
-    (vx, vy, ωz) in the body frame, dodge weight)`` tuple of world 0 is appended per step."""
+    (vx, vy, ωz) in the body frame, dodge weight)`` tuple of world 0 is appended per step.
+    ``overrides`` (``key=value``) on the benchmark's env config."""
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.switch import ModeSwitch
 
@@ -126,7 +127,7 @@ def run_walking_regime(dodge: PolicyAdapter | None, walk: PolicyAdapter | None, 
         raise ValueError("walking regime: a walk policy alone dodges nothing: give --throws 0 (it measures command "
                          "tracking and falls), or a dodge policy with --policy")
     policy = dodge if dodge is not None else walk
-    cfg = eval_config(policy, worlds, device, seed)
+    cfg = eval_config(policy, worlds, device, seed, overrides)
     cfg.env.throws.standing_fraction = 1.0  # no timer throws: the plan fires them
     cfg.env.episode_length_s = 1e6  # a fall respawns; nothing else ends a world's walk
     env = DodgeEnv(cfg, cuda_graph=False)
