@@ -86,7 +86,7 @@ def test_state_policy_on_the_mujoco_robot_reads_the_estimate(state_export):
         hit |= backend.events()["hit"]  # after a contact the ball is deflected: not the throw
         ok = bool(est.valid[0])
         valid.append(ok)
-        seen.append(bool(loop.estimator.estimator.measurement.present[0]))
+        seen.append(bool(loop.estimator.estimator.measurement.present))
         if ok:
             np.testing.assert_allclose(obs[pos_slot], loop.estimator.estimate_h[0], atol=1e-5)
             np.testing.assert_allclose(obs[vel_slot], loop.estimator.estimate_h[1], atol=1e-5)

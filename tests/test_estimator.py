@@ -433,3 +433,36 @@ def test_estimate_in_the_base_and_heading_frames():
     assert torch.allclose(pos_h[0], torch.tensor([0.0, -1.0, 1.5], dtype=torch.float64), atol=1e-12)
     assert torch.allclose(vel_h[0], torch.tensor([-1.0, 4.0, 1.0], dtype=torch.float64), atol=1e-12)
     assert torch.allclose(torch.diagonal(cov_h[0]), torch.tensor([1.0, 4.0, 1.0, 1.0, 9.0, 1.0], dtype=torch.float64))
+
+
+def test_the_one_ball_path_gives_the_batched_estimates():
+    """``OneBallEstimator`` (numpy, the deploy loop's) and ``BallEstimator`` (torch, batched) on the
+    same frames: the training's depth noise on the bouncing lob (outliers, dropouts, the bounce the
+    filter gates out), lost frames, a jump that restarts the track, with drag on: the same
+    estimate, covariance, validity and acceptance at every frame, to 1e-6."""
+    from pacman_rl.estimator import OneBallEstimator
+
+    cfg = EstimatorCfg(drag=0.065)
+    batched = BallEstimator(1, CAMERA, DT, cfg, dtype=torch.float64)
+    one = OneBallEstimator(CAMERA, DT, cfg)
+    cam_pos, cam_rot = _static_camera(1)
+    p, _ = bouncing_parabola(45, **TRAJ)
+    path = torch.cat([p, p[-1:].expand(12, 3), torch.tensor([[2.5, 0.2, 1.3]] * 6, dtype=torch.float64),
+                      torch.tensor([[2.5, -0.9, 1.3]] * 8, dtype=torch.float64)])
+    gen = torch.Generator().manual_seed(3)
+    noise = PerceptionCfg()
+    checked = valid_frames = 0
+    for k, pk in enumerate(path):
+        centre_c = ((pk - cam_pos).unsqueeze(-2) @ cam_rot).squeeze(-2)
+        depth = randomize_depth(render_sphere(centre_c, torch.full((1,), 0.1, dtype=torch.float64)), FAR, noise, gen)
+        if 45 <= k < 57:
+            depth[:] = FAR  # the ball gone: the track coasts, then is lost
+        e = batched.update(depth, cam_pos, cam_rot)
+        one.update(depth[0].numpy(), cam_pos[0].numpy(), cam_rot[0].numpy())
+        o = one.estimate
+        assert bool(e.valid[0]) == bool(o.valid[0]) and bool(e.measured[0]) == bool(o.measured[0]), k
+        for a, b in ((e.pos_w, o.pos_w), (e.vel_w, o.vel_w), (e.cov_w, o.cov_w)):
+            assert torch.allclose(a, b, atol=1e-6, rtol=0), (k, a, b)
+        checked += 1
+        valid_frames += bool(o.valid[0])
+    assert checked == len(path) and 30 < valid_frames < len(path)

@@ -24,6 +24,7 @@ import torch
 from pacman_rl.config import Config, SimCfg, TrackerCfg, config_to_dict
 from pacman_rl.robot import g1
 from pacman_rl.rotations import quat_to_matrix
+from pacman_rl.switch import live_track
 
 # ---------------------------------------------------------------------------- the actor layout
 
@@ -186,9 +187,9 @@ class GimbalTracker:
         estimate after the last frame: ball position (N, 3), velocity (N, 3), validity (N,)."""
         c = self.cfg
         rot = quat_to_matrix(torso_quat_w)  # (N, 3, 3)
-        rel = ball_pos_w - (torso_pos_w + rot @ self.mount_t)  # (N, 3) mount → ball
-        closing = -(rel * ball_vel_w).sum(-1) / rel.norm(dim=-1).clamp_min(1e-6)
-        follow = valid & (closing > c.min_closing_speed) & (ball_pos_w[:, 2] > self.floor_height + c.min_height)
+        mount = torso_pos_w + rot @ self.mount_t
+        follow = live_track(ball_pos_w, ball_vel_w, valid, mount, c.min_closing_speed, c.min_height,
+                            self.floor_height)
         want = gimbal_target(torso_pos_w, torso_quat_w, ball_pos_w + c.lead_time * ball_vel_w, follow,
                              self.sim_cfg, self.mount_t)  # 0 where not followed
         lost = torch.where(follow, torch.zeros_like(self.lost_time), self.lost_time + self.dt)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from pacman_rl.config import EstimatorCfg
@@ -394,3 +395,172 @@ class BallEstimator:
         self.rejected.copy_(torch.where(start, torch.zeros_like(rejected), rejected))
         self._estimate = self._pack(took)
         return self._estimate
+
+
+# ---------------------------------------------------------------------------- one ball, no batching
+
+
+class OneMeasurement(NamedTuple):
+    """``Measurement`` of one frame, numpy: centre (3,), covariance (3, 3), present, pixels."""
+
+    pos_c: np.ndarray
+    cov_c: np.ndarray
+    present: bool
+    pixels: int
+
+
+class OneBallEstimator:
+    """``BallEstimator`` for one robot (N = 1), in numpy float64: the same measurement, filter
+    and track logic, without torch's per-operation cost on tensors of one world (the deploy loop's
+    2 ms budget). It works on the ball pixels only (a few of the image's thousands). The batched
+    class stays the reference: the tests run both on recorded frames and require the same estimates
+    to 1e-6. ``update`` takes (H, W) depth, (3,) camera position and (3, 3) rotation; the state is
+    ``x``, ``P``, ``valid`` (numpy), ``estimate`` the batched class's ``BallEstimate`` with a leading
+    dimension of one (torch float64), and ``measurement`` the last frame's ``OneMeasurement``."""
+
+    def __init__(self, camera: CameraModel, dt: float, cfg: EstimatorCfg | None = None):
+        self.cfg = cfg or EstimatorCfg()
+        self.camera = camera
+        self.dt = dt
+        self.rays_c = pixel_rays(camera, dtype=torch.float64).numpy()  # (P, 3)
+        self.cos_axis = -self.rays_c[:, 2]
+        self.gravity_w = np.array([0.0, 0.0, -self.cfg.gravity])
+        self.x = np.zeros(6)
+        self.P = np.eye(6)
+        self.active, self.age, self.missed, self.rejected = False, 0, 0, 0
+        self.measured = False
+        self.measurement: OneMeasurement | None = None
+        self.meas_pos_w = np.zeros(3)
+        q = self.cfg.accel_noise**2
+        e = np.eye(3)
+        self._Q = lambda dt: q * np.block([[e * dt**4 / 4, e * dt**3 / 2], [e * dt**3 / 2, e * dt**2]])  # noqa: E731
+        w, h = camera.width, camera.height
+        p = np.arange(w * h)
+        self._edge = (p < w) | (p >= (h - 1) * w) | (p % w == 0) | (p % w == w - 1)
+
+    def reset(self) -> None:
+        """Forget the track."""
+        self.active, self.age, self.missed, self.rejected = False, 0, 0, 0
+        self.measured = False
+
+    @property
+    def valid(self) -> bool:
+        return self.active and self.age >= self.cfg.min_frames
+
+    @property
+    def estimate(self) -> BallEstimate:
+        t = lambda a: torch.from_numpy(np.array(a, dtype=np.float64)).unsqueeze(0)  # noqa: E731
+        return BallEstimate(t(self.x[:3]), t(self.x[3:]), t(self.P), torch.tensor([self.valid]),
+                            torch.tensor([self.measured]))
+
+    @staticmethod
+    def _lower_median(values: np.ndarray) -> float:
+        """The lower median of a 1-D array (inf where empty), as ``_masked_median``."""
+        if values.size == 0:
+            return math.inf
+        k = (values.size - 1) // 2
+        return float(np.partition(values, k)[k])
+
+    def measure(self, depth):
+        """``measure_ball`` of one (H, W) image: (pos_c (3,), cov_c (3, 3), present, pixels)."""
+        cfg, cam = self.cfg, self.camera
+        d = np.asarray(depth, dtype=np.float64).reshape(-1)
+        with np.errstate(invalid="ignore"):
+            idx = np.flatnonzero(np.isfinite(d) & (d > cfg.near) & (d < cfg.far))
+        rng = d[idx] / self.cos_axis[idx]
+        med = self._lower_median(rng)
+        keep = np.abs(rng - med) <= cfg.outlier_gate
+        idx, rng = idx[keep], rng[keep]
+        count = idx.size
+        cut = bool(self._edge[idx].any())
+        present = count >= cfg.min_pixels
+        rays = self.rays_c[idx]
+        bearing = (self.cos_axis[idx] ** 3) @ rays
+        bearing = bearing / max(float(np.linalg.norm(bearing)), 1e-12)
+        if not present:
+            bearing = np.array([0.0, 0.0, -1.0])
+        cos_phi = np.clip(rays @ bearing, -1.0, 1.0)
+        disc = cfg.ball_radius**2 - rng**2 * (1.0 - cos_phi**2)
+        centre = rng * cos_phi + np.sqrt(np.maximum(disc, 0.0))
+        hits = disc >= 0
+        dist = self._lower_median(centre[hits] if hits.any() else centre)
+        dist = dist if present else 1.0
+        pos_c = dist * bearing
+        cos_b = max(-bearing[2], 0.1)
+        var_along = (cfg.depth_offset**2 / 3.0 + cfg.depth_jitter**2 / max(count, 1)) / cos_b**2
+        var_across = (dist * cfg.bearing_noise / cam.focal) ** 2 + float(cut) * cfg.cut_noise**2
+        outer = np.outer(bearing, bearing)
+        cov_c = var_across * (np.eye(3) - outer) + var_along * outer
+        return pos_c, cov_c, present, count
+
+    def _predict(self, dt: float):
+        cfg = self.cfg
+        p, v = self.x[:3], self.x[3:]
+        e = np.eye(3)
+        acc, dacc_dv = self.gravity_w.copy(), np.zeros((3, 3))
+        if cfg.drag > 0:
+            speed = float(np.linalg.norm(v))
+            acc = acc - cfg.drag * speed * v
+            unit = v / max(speed, 1e-6)
+            dacc_dv = -cfg.drag * (speed * e + speed * np.outer(unit, unit))
+        p_new = p + v * dt + 0.5 * acc * dt * dt
+        v_new = v + acc * dt
+        F = np.block([[e + 0.5 * dt * dt * dacc_dv, e * dt + 0.5 * dt * dt * dacc_dv],
+                      [dt * dacc_dv, e + dt * dacc_dv]])
+        P = F @ self.P @ F.T + self._Q(dt)
+        floor = cfg.floor_height + cfg.ball_radius
+        if p_new[2] < floor:
+            if v_new[2] < -cfg.bounce_min_speed:  # a bounce: reflected, the velocity's covariance inflated
+                p_new[2] = 2 * floor - p_new[2]
+                v_new = np.array([v_new[0] * cfg.bounce_friction, v_new[1] * cfg.bounce_friction,
+                                  -cfg.restitution * v_new[2]])
+                jac = np.array([1.0, 1.0, -1.0, cfg.bounce_friction, cfg.bounce_friction, -cfg.restitution])
+                P = jac[:, None] * P * jac[None, :] + np.diag([0, 0, 0] + [cfg.bounce_vel_std**2] * 3)
+            else:  # resting on the floor
+                p_new[2] = floor
+                v_new[2] = max(v_new[2], 0.0)
+        return np.concatenate([p_new, v_new]), P
+
+    def update(self, depth, cam_pos_w, cam_rot_w, dt: float | None = None) -> None:
+        """``BallEstimator.update`` for the one ball: depth (H, W), camera position (3,), rotation
+        (3, 3). The state is in ``x``, ``P``, ``valid`` (numpy); ``estimate`` packs it as the batched
+        class's ``BallEstimate`` (torch: read it only where needed, it costs more than the update)."""
+        cfg = self.cfg
+        dt = self.dt if dt is None else dt
+        cam_pos_w, cam_rot_w = np.asarray(cam_pos_w, dtype=np.float64), np.asarray(cam_rot_w, dtype=np.float64)
+        pos_c, cov_c, present, count = self.measure(depth)
+        self.measurement = OneMeasurement(pos_c, cov_c, present, count)
+        z = cam_pos_w + cam_rot_w @ pos_c
+        R = cam_rot_w @ cov_c @ cam_rot_w.T
+        self.meas_pos_w = z
+        x_pred, P_pred = self._predict(dt) if self.active else (self.x, self.P)
+        accept, start = False, False
+        x, P = x_pred, P_pred
+        if self.active and present:
+            innov = z - x_pred[:3]
+            S_inv = np.linalg.inv(P_pred[:3, :3] + R)
+            if float(innov @ S_inv @ innov) <= cfg.gate**2:
+                accept = True
+                K = P_pred[:, :3] @ S_inv
+                x = x_pred + K @ innov
+                IKH = np.eye(6)
+                IKH[:, :3] -= K
+                P = IKH @ P_pred @ IKH.T + K @ R @ K.T
+        rejected = self.rejected + 1 if (self.active and present and not accept) else 0
+        if present and (not self.active or rejected >= cfg.max_rejected):
+            start = True
+            x = np.concatenate([z, np.zeros(3)])
+            P = np.zeros((6, 6))
+            P[:3, :3] = R
+            P[3:, 3:] = np.eye(3) * cfg.init_vel_std**2
+        P = 0.5 * (P + P.T)
+        took = accept or start
+        age = 1 if start else self.age + int(accept)
+        missed = 0 if took else self.missed + 1
+        alive = (self.active or start) and missed <= cfg.max_missed
+        self.x, self.P = x, P
+        self.active = alive
+        self.age = age if alive else 0
+        self.missed = missed if alive else 0
+        self.rejected = 0 if start else rejected
+        self.measured = took

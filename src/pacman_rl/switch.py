@@ -2,9 +2,10 @@
 
 Owns the body-frame twist command toward a station (``goto_command``: the training env's
 walk-home worlds, the deployment regime and the deploy loop), the station test (one set of
-tolerances), the "ball passed" test, the hand-over rule (``HANDOVERS``) and the 0.5 s joint-target
-blend between the two policies (``ModeSwitch``, batched over N robots: the benchmark's worlds, or
-the one robot of the deploy loop). Pure torch; it must not import the simulator, so the robot's
+tolerances), what makes an estimated ball live (``live_track``), the "ball passed" test, the
+hand-over rule (``HANDOVERS``) and the 0.5 s joint-target blend between the two policies
+(``ModeSwitch``, batched over N robots: the benchmark's worlds, or the one robot of the deploy
+loop). Pure torch; it must not import the simulator, so the robot's
 computer runs it.
 """
 
@@ -39,6 +40,21 @@ HANDOVERS = ("throw", "station")
   at its station, and stands there until the next throw (kinder to the dodge policy).
 
 Either way the walk policy takes over once the throw has passed (``PASSED_S``), blended."""
+
+
+def live_track(ball_pos_w: torch.Tensor, ball_vel_w: torch.Tensor, valid: torch.Tensor, viewer_pos_w: torch.Tensor,
+               min_closing_speed: float, min_height: float, floor_height: float = 0.0) -> torch.Tensor:
+    """(N,) bool: the robot's own estimate (``estimator.BallEstimate``: position, velocity (N, 3),
+    validity (N,), world frame) holds a thrown ball in play: a valid track whose ball closes on
+    ``viewer_pos_w`` (N, 3) (the camera) faster than ``min_closing_speed`` and flies ``min_height``
+    above ``floor_height``. A ball at rest or rolling on the floor, one moving away, one that has
+    passed or bounced off the robot is not live. The one rule: the gimbal tracker follows these
+    tracks (``contract.GimbalTracker``, with ``env.tracker``'s thresholds), and the walk ↔ dodge
+    switch hands over on them where the ball comes from the estimator (the deploy loop, the
+    deployment regime on ``--ball-source estimator``). Torch tensors or numpy arrays alike."""
+    rel = ball_pos_w - viewer_pos_w  # torch tensors (the env, the tracker) or numpy arrays (one robot)
+    closing = -(rel * ball_vel_w).sum(-1) / ((rel * rel).sum(-1) ** 0.5 + 1e-6)
+    return valid & (closing > min_closing_speed) & (ball_pos_w[..., 2] > floor_height + min_height)
 
 
 def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,

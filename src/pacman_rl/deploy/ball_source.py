@@ -8,10 +8,12 @@ ball tracker (``--ball-source estimator``):
   the measured joint angles (forward kinematics of the chain pelvis → torso → camera), the
   pelvis's xy from the pose source and its height from the lower foot standing on the floor;
 - ``EstimatorBallSource``: per control step, the camera's (H, W) depth and mask → masked planar
-  depth → ``BallEstimator`` (N = 1) → the ``BallState`` the policy reads (the ball relative to the
-  pelvis in its heading frame; the pelvis's velocity from successive poses), with the estimate,
-  its covariance and the validity flag kept for recordings. Where there is no valid track the
-  policy sees the parked ball by its home (what training's oracle saw of a ball out of play).
+  depth → ``OneBallEstimator`` (the estimator's numpy path) → the ``BallState`` the policy reads
+  (the ball relative to the pelvis in its heading frame; the pelvis's velocity from successive
+  poses), with the estimate, its covariance and the validity flag kept for recordings. Where there
+  is no valid track the policy sees the parked ball by its home (what training's oracle saw of a
+  ball out of play). ``live`` is ``switch.live_track`` of the estimate: an airborne ball closing
+  on the camera (a ball resting or rolling in view is tracked, but not live).
 
 Bad input is one line (``ValueError``): a camera that gives no ball mask, or a mask whose shape is
 not the depth image's. It imports CPU MuJoCo (for the kinematics) but neither warp nor mujoco_warp.
@@ -22,12 +24,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
 
-from pacman_rl.config import EstimatorCfg, ThrowCfg
+from pacman_rl.config import EstimatorCfg, ThrowCfg, TrackerCfg
 from pacman_rl.deploy.backend import BallState, RobotState
 from pacman_rl.deploy.pose import yaw_of_quat
-from pacman_rl.estimator import BallEstimate, BallEstimator, CameraModel, in_frame, yaw_rotation
+from pacman_rl.estimator import BallEstimate, CameraModel, OneBallEstimator
+from pacman_rl.switch import live_track
 
 
 class CameraPose:
@@ -63,14 +65,17 @@ class EstimatorBallSource:
     """
 
     def __init__(self, camera, fovy: float, dt: float, cfg: EstimatorCfg | None = None,
-                 pose: CameraPose | None = None, where: str = "the robot"):
+                 pose: CameraPose | None = None, where: str = "the robot", live_cfg: TrackerCfg | None = None):
         self.read = camera
         self.where = where
         self.cfg = cfg or EstimatorCfg()
+        self.live_cfg = live_cfg or TrackerCfg()
+        """The thresholds of ``switch.live_track`` (the tracker's): when the estimate is a live throw."""
         self.dt = dt
         depth, mask = self._image()
         self.camera_model = CameraModel(depth.shape[1], depth.shape[0], float(fovy))
-        self.estimator = BallEstimator(1, self.camera_model, dt, self.cfg, dtype=torch.float64)
+        self.estimator = OneBallEstimator(self.camera_model, dt, self.cfg)
+        """The one-ball path of the estimator (numpy; the same estimates as ``BallEstimator``)."""
         self.pose = pose or CameraPose()
         park = ThrowCfg().park_offset
         self._park = np.array([park[0], park[1], max(park[2], self.cfg.ball_radius)])
@@ -79,11 +84,14 @@ class EstimatorBallSource:
         self._pelvis_prev: np.ndarray | None = None
         self.pelvis_vel_w = np.zeros(3)
         """(3,) the pelvis's velocity from successive poses, m/s (low-passed)."""
-        self.estimate: BallEstimate | None = None
-        """The latest estimate (world frame of the pose source), for recordings."""
         self.estimate_h: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         """(pos (3,), vel (3,), cov (6, 6)) of the latest estimate relative to the pelvis, heading frame."""
         self.warm_up()
+
+    @property
+    def estimate(self) -> BallEstimate:
+        """The latest estimate (world frame of the pose source), for recordings and tests."""
+        return self.estimator.estimate
 
     def _image(self) -> tuple[np.ndarray, np.ndarray]:
         """One camera reading, checked: (depth (H, W), mask (H, W) bool)."""
@@ -98,11 +106,10 @@ class EstimatorBallSource:
         return depth, mask.astype(bool)
 
     def warm_up(self) -> None:
-        """Run the estimator's first calls (allocation, torch's first-call costs) at start, then forget."""
-        empty = torch.full((1, self.camera_model.height, self.camera_model.width), math.inf, dtype=torch.float64)
+        """Run the estimator's first calls (allocation, first-call costs) at start, then forget."""
+        empty = np.full((self.camera_model.height, self.camera_model.width), math.inf)
         for _ in range(3):
-            self.estimator.update(empty, torch.zeros(1, 3, dtype=torch.float64),
-                                  torch.eye(3, dtype=torch.float64).unsqueeze(0))
+            self.estimator.update(empty, np.zeros(3), np.eye(3))
         self.estimator.reset()
 
     def reset(self, home_xy=(0.0, 0.0)) -> None:
@@ -119,22 +126,23 @@ class EstimatorBallSource:
         depth, mask = self._image() if image is None else image[:2]
         masked = np.where(mask & np.isfinite(depth) & (depth > 0), depth, np.inf)
         cam_pos, cam_rot, pelvis = self.pose(state, xy, gimbal_angle)
-        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64)).unsqueeze(0)  # noqa: E731
-        est = self.estimator.update(t(masked), t(cam_pos), t(cam_rot))
-        self.estimate = est
+        self.estimator.update(masked, cam_pos, cam_rot)
         if self._pelvis_prev is not None:  # one-pole low-pass of the pose's finite difference, 0.1 s
             raw = (pelvis - self._pelvis_prev) / self.dt
             a = self.dt / (self.dt + 0.1)
             self.pelvis_vel_w = (1 - a) * self.pelvis_vel_w + a * raw
         self._pelvis_prev = pelvis
         yaw = yaw_of_quat(state.quat)
-        pos_h, vel_h, cov_h = in_frame(est, t(pelvis), yaw_rotation(torch.tensor([yaw], dtype=torch.float64)),
-                                       t(self.pelvis_vel_w))
-        self.estimate_h = (pos_h[0].numpy(), vel_h[0].numpy(), cov_h[0].numpy())
-        valid = bool(est.valid[0])
-        if valid:
-            return BallState(pos_h[0].numpy().copy(), vel_h[0].numpy().copy(), True)
         c, s = math.cos(yaw), math.sin(yaw)
-        to_h = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        to_h = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world → heading frame
+        x, P = self.estimator.x, self.estimator.P
+        block = np.zeros((6, 6))
+        block[:3, :3] = block[3:, 3:] = to_h
+        pos_h, vel_h = to_h @ (x[:3] - pelvis), to_h @ (x[3:] - self.pelvis_vel_w)
+        self.estimate_h = (pos_h, vel_h, block @ P @ block.T)
+        live = bool(live_track(x[:3], x[3:], self.estimator.valid, cam_pos, self.live_cfg.min_closing_speed,
+                               self.live_cfg.min_height, self.cfg.floor_height))
+        if self.estimator.valid:  # the policy reads a valid track's ball; the switch hands over on a live one
+            return BallState(pos_h.copy(), vel_h.copy(), live)
         park_w = np.array([self.home_xy[0] + self._park[0], self.home_xy[1] + self._park[1], self._park[2]])
         return BallState(to_h @ (park_w - pelvis), to_h @ -self.pelvis_vel_w, False)

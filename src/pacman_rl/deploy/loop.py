@@ -122,8 +122,10 @@ class DeployLoop:
         self.ball_source = ball_source
         check_reads_ball(self.meta["perception"], ball_source, barrier_filter, "--filter")
         self.estimator: EstimatorBallSource | None = None
-        """The ball from the backend's camera (``ball_source="estimator"``)."""
-        if ball_source == "estimator":
+        """The ball from the backend's camera: a state policy's ball and the +filter's
+        (``ball_source="estimator"``), and, with a walk policy, what the switch decides from
+        where the ball comes from the robot's own eyes (a camera policy, or the estimator)."""
+        if ball_source == "estimator" or (self.camera and self.walk is not None):
             self.estimator = EstimatorBallSource(backend.camera, float(self.meta["depth"]["fovy"]), self.dt,
                                                  estimator_cfg, where=backend.name)
         self.filter = JointFilter(self.dt, ball_radius=self.estimator.cfg.ball_radius if self.estimator else None
@@ -194,8 +196,9 @@ class DeployLoop:
                 self.home_xy, self.home_yaw = xy.copy(), yaw
                 if self.estimator is not None:
                     self.estimator.reset(xy)
-        if self.estimator is not None:
-            ball = self.estimator.update(state, xy, image)
+        seen = self.estimator.update(state, xy, image) if self.estimator is not None else None
+        if self.ball_source == "estimator":
+            ball = seen
             if self.recorder is not None and BALL_STATE in caps:  # the truth beside it, same instant
                 self.true_ball = self.backend.ball_state()
         else:
@@ -206,7 +209,8 @@ class DeployLoop:
             pos, yaw_t = t(xy), torch.tensor([yaw], dtype=torch.float32)
             home, home_yaw = t(self.home_xy), torch.tensor([self.home_yaw], dtype=torch.float32)
             before = int(self.switch.mode[0])
-            live = ball.live if ball is not None else bool(self.last_report is not None and self.last_report.accepted)
+            # a live throw (switch.live_track): by the robot's own eyes where it has them, else the ball state
+            live = (seen if seen is not None else ball).live
             self.switch.update(torch.tensor([live]), pos, yaw_t, home, home_yaw)
             self.stats.switches += int(self.switch.mode[0]) != before
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
