@@ -172,3 +172,41 @@ def test_deploy_observation_matches_the_training_env():
         seen |= bool((frame < 1.0).any())
     print(f"max |deploy − train| over 45 steps: {worst:.2e}")
     assert seen and worst < 1e-5
+
+
+def _modes_over_throws(ball_source: str, throws, times, seconds: float):
+    """Per control step: the loop's mode, with the published state policy and the CPU walk policy."""
+    backend = MujocoBackend()
+    loop = DeployLoop("policies/link_cbf_state/export", backend, "results/walk_cpu/export", realtime=False,
+                      ball_source=ball_source)
+    pending, modes, fired = list(enumerate(times)), [], []
+    for step in range(int(round(seconds / loop.dt))):
+        while pending and backend.read_state().stamp >= pending[0][1] - 1e-9:
+            k, _ = pending.pop(0)
+            backend.throw(throws, k)
+            fired.append(step)
+        loop.step()
+        modes.append(loop.mode)
+    loop.shutdown()
+    return modes, fired, loop.stats.switches
+
+
+def test_on_the_estimators_ball_the_switch_hands_over_at_each_throw_and_back_as_with_the_truth():
+    """The robot's own eyes (``--ball-source estimator``): the walk policy hands over at each throw
+    (within its flight) and takes the robot back after it, as the truth's switch does, the
+    switches within one per throw of the truth's (a ball resting in view after its throw is
+    tracked, but not live, so the walk policy keeps the robot). Seed 1's throws (UP, DOWN, UP) come
+    into the head camera's view in flight; a low UP throw from the side can stay below and beside
+    it until it has passed (seed 5's second), and then no camera-driven switch can hand over."""
+    throws = seeded_throws(3, 1)
+    times = [1.0, 4.0, 7.0]
+    counts = {}
+    for source in ("truth", "estimator"):
+        modes, fired, counts[source] = _modes_over_throws(source, throws, times, 10.0)
+        for k, at in enumerate(fired):
+            end = fired[k + 1] if k + 1 < len(fired) else len(modes)
+            window = modes[at : at + 31]  # the flight (≤ 0.63 s)
+            assert modes[at - 1] == "walk" and "dodge" in window, (source, k)
+            after = modes[at + window.index("dodge") : end]
+            assert "walk" in after and after[-1] == "walk", (source, k)  # back to the walk policy before the next
+    assert abs(counts["estimator"] - counts["truth"]) <= len(times) and counts["estimator"] >= 2 * len(times)
