@@ -91,9 +91,10 @@ def flight_frames(sim, mount, camera, n: int = 40):
     return frames
 
 
-def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_text: str = "848x480@60"):
+def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_text: str = "848x480@60",
+                      threaded: bool = True):
     """The G1 in dry run beside ``sim``, its camera the RealSense path (a software D435i with the
-    datasheet's fields of view at ``mode_text``, or ``bag``)."""
+    datasheet's fields of view at ``mode_text``, or ``bag``), on a thread of its own (``threaded``)."""
     import time
 
     from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
@@ -103,7 +104,7 @@ def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_te
     mount = CameraMount.parse(mount_name)
     clock = lambda: float(sim.data.time)  # noqa: E731 - the robot's clock in a dry run
     if bag is not None:
-        camera = HeadCamera(RealSenseCamera(bag=bag, clock=clock), meta["depth"], mount)
+        camera = HeadCamera(RealSenseCamera(bag=bag, clock=clock), meta["depth"], mount, threaded=threaded)
         return G1LowLevel(meta, dry_run=True, sim=sim, camera=camera), camera, "recording " + Path(bag).name
     mode = RealSenseMode.parse(mode_text)
     device = SoftwareD435(Pinhole.from_fov(mode.width, mode.height, 87.0, 58.0),
@@ -124,7 +125,7 @@ def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_te
     for _ in range(2):
         feed()
     time.sleep(0.05)
-    camera = HeadCamera(source, meta["depth"], mount)
+    camera = HeadCamera(source, meta["depth"], mount, threaded=threaded)
     dev = f"software D435i {device.depth_intrinsics.width}x{device.depth_intrinsics.height}@{device.fps}"
     return FedG1(meta, dry_run=True, sim=sim, camera=camera), camera, dev
 
@@ -142,6 +143,9 @@ def main(argv=None) -> None:
                     help="--camera realsense: the mount the frames are rendered from and reprojected through")
     ap.add_argument("--camera-bag", default=None, help="--camera realsense: replay this recording instead")
     ap.add_argument("--camera-mode", default="848x480@60", help="--camera realsense: the software D435i's mode")
+    ap.add_argument("--camera-inline", action="store_true",
+                    help="--camera realsense: read, segment and reproject each frame inside the control step "
+                         "(the default: on the camera's own thread, as pacman-play does)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -160,7 +164,8 @@ def main(argv=None) -> None:
         backend = sim
         if args.camera == "realsense":
             backend, camera, camera_name = realsense_backend(load_policy(dodge)[1], sim, args.camera_mount,
-                                                             args.camera_bag, args.camera_mode)
+                                                             args.camera_bag, args.camera_mode,
+                                                             threaded=not args.camera_inline)
         loop = DeployLoop(dodge, backend, walk, realtime=False, ball_source=args.ball_source,
                           barrier_filter=args.filter)
         seconds = args.steps * loop.dt
@@ -170,6 +175,12 @@ def main(argv=None) -> None:
             stage_ms = {key: round(v, 3) for key, v in camera.mean_timings().items()}
             stage_ms["frame_pairs"] = camera.frames
             stage_ms["coverage_2m"] = round(camera.coverage((2.0,))[0].fraction, 3)
+            if camera.thread is not None:
+                lat_c = 1e3 * np.array(camera.latencies or [0.0])
+                stage_ms.update(thread=True, frame_rate_hz=round(camera.frame_rate, 1),
+                                latency_mean_ms=round(float(lat_c.mean()), 2),
+                                latency_worst_ms=round(float(lat_c.max()), 2))
+            camera.close()
     lat = 1e3 * np.array(stats.latencies)
     row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter,
            "camera": camera_name + (f", mount {args.camera_mount}" if camera is not None else ""),

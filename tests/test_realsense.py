@@ -523,3 +523,42 @@ def test_the_loop_gates_a_cameras_own_stamps(tmp_path, perception):
             assert loop.last_report.stale is stale and loop.last_report.age == pytest.approx(lag)
         else:
             assert loop.estimator.estimate is not None
+
+
+@needs_rs
+def test_the_camera_thread_never_blocks_a_step_and_gives_the_newest_frame(scene):
+    """``HeadCamera(threaded=True)``: ``camera()`` returns at once whether or not a frame pair has
+    come (the last result, with its capture stamp, so the node can call it stale); a pair pushed
+    to the device comes through on the camera's thread, with its stamp and a measured latency; an
+    error on the thread is raised by the next ``camera()``; ``close`` stops the thread."""
+    from pacman_rl.deploy.realsense import CameraError, HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
+
+    depth_pin, color_pin = D435I_424
+    device = SoftwareD435(depth_pin, color_pin)
+    source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device)
+    scene.place((2.5, 0.1, 1.5), 0.1)
+    depth, rgb = scene.views(TEST_MOUNT, depth_pin, color_pin)
+    device.push(depth, rgb, time.time() * 1e3)
+    head = HeadCamera(source, META, TEST_MOUNT, threaded=True)
+    assert head.thread is not None and head.thread.is_alive()
+    first = head()
+    t0 = time.perf_counter()
+    for _ in range(200):  # no new frames: every call returns the last result at once
+        again = head()
+    assert (time.perf_counter() - t0) / 200 < 1e-3 and again[2] == first[2]
+    scene.place((2.0, -0.1, 1.4), 0.1)
+    depth, rgb = scene.views(TEST_MOUNT, depth_pin, color_pin)
+    device.push(depth, rgb, time.time() * 1e3)
+    deadline = time.monotonic() + 5.0
+    while head()[2] == first[2]:
+        assert time.monotonic() < deadline, "the thread gave no new frame pair"
+        time.sleep(0.001)
+    newest = head()
+    assert newest[2] > first[2] and newest[1].any() and len(head.latencies) >= 1 and head.latencies[-1] >= 0
+    frame, report = node_frame(newest)
+    assert report.reason == "ok"
+    head._error = CameraError("the camera went away")  # what the thread leaves when a read fails
+    with pytest.raises(CameraError, match="went away"):
+        head()
+    head.close()
+    assert not head.thread.is_alive()

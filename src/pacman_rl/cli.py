@@ -399,7 +399,7 @@ def _realsense_camera(args, meta: dict, sim):
     source = RealSenseCamera(mode, bag=args.camera_bag, record=args.camera_record, serial=args.camera_serial,
                              clock=clock)
     try:
-        camera = HeadCamera(source, meta["depth"], mount, segmenter)
+        camera = HeadCamera(source, meta["depth"], mount, segmenter, threaded=True)  # off the control thread
     except BaseException:
         source.close()
         raise

@@ -36,6 +36,7 @@ frame the stream goes stale, and the perception node holds, then blanks, the fra
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -658,12 +659,19 @@ class HeadCamera:
     by ball coverage to (9k, 16k), pools and gates it. Where the real camera does not see, the
     image has no return (far). Between frame pairs the last result is given again with its stamp
     (the node calls it a repeat, and a stale one once it is old). ``timings``: the last pair's
-    stage times, ms (align, segment, reproject: what the loop's step pays for the camera).
+    stage times, ms (align, segment, reproject).
+
+    ``threaded`` (``start``): the frame pairs are read, segmented and reprojected on a thread of
+    their own, and ``camera()`` gives the newest finished result at once, with its capture stamp
+    (the perception node's staleness gate still acts); a late or dropped frame never blocks a
+    control step. ``frame_rate`` and ``latency`` (capture to result, on the robot's clock) say
+    how the camera keeps up. Without it, each ``camera()`` call does that work itself (what a
+    control step then pays). An error on the thread is raised by the next ``camera()``.
     """
 
     def __init__(self, source: RealSenseCamera, meta_depth: dict, mount: CameraMount | None = None,
                  segmenter: BallSegmenter | None = None, gates: GateConfig | None = None,
-                 oversample: int | None = None):
+                 oversample: int | None = None, threaded: bool = False):
         self.source = source
         self.mount = mount or MOUNTS["g1_head_d435i"]
         self.segmenter = segmenter or ColorSegmenter(("orange",))
@@ -681,7 +689,51 @@ class HeadCamera:
         """Each stage's time summed over the frame pairs processed, ms."""
         self.frames = 0
         """Frame pairs processed."""
+        self.latencies: list[float] = []
+        """Per frame pair processed on the thread: its capture stamp to its result, s (robot's clock)."""
+        self.stamps: list[float] = []
+        """The capture stamps of the frame pairs processed on the thread, s."""
         self._last = self._process(first)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self.thread: threading.Thread | None = None
+        if threaded:
+            self.start()
+
+    def start(self) -> None:
+        """Process frame pairs on a thread of their own from now on (see the class docstring)."""
+        if self.thread is None:
+            self.thread = threading.Thread(target=self._run, name="head-camera", daemon=True)
+            self.thread.start()
+
+    def _run(self) -> None:
+        clock = getattr(self.source, "clock", time.monotonic)
+        try:
+            while not self._stop.is_set():
+                t0 = time.perf_counter()
+                frame = self.source.read()
+                if frame is None:
+                    self._stop.wait(0.001)  # nothing new: look again in a millisecond
+                    continue
+                t1 = time.perf_counter()
+                result = self._process(frame)
+                self.timings["read_align_ms"] = 1e3 * (t1 - t0)
+                with self._lock:
+                    self._last = result
+                    for key, value in self.timings.items():
+                        self.timing_totals[key] = self.timing_totals.get(key, 0.0) + value
+                    self.latencies.append(float(clock()) - frame.stamp)
+                    self.stamps.append(frame.stamp)
+        except BaseException as err:  # noqa: BLE001 - handed to the control thread's next camera() call
+            self._error = err
+
+    @property
+    def frame_rate(self) -> float:
+        """Frame pairs processed per second of capture time on the thread (0 before two)."""
+        with self._lock:
+            span = self.stamps[-1] - self.stamps[0] if len(self.stamps) > 1 else 0.0
+            return (len(self.stamps) - 1) / span if span > 0 else 0.0
 
     def coverage(self, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
         """Which part of the trained field of view this camera's depth and RGB both see (its own
@@ -716,6 +768,11 @@ class HeadCamera:
         return depth, np.isfinite(depth), frame.stamp
 
     def __call__(self) -> tuple[np.ndarray, np.ndarray, float]:
+        if self.thread is not None:
+            if self._error is not None:
+                raise self._error
+            with self._lock:
+                return self._last
         t0 = time.perf_counter()
         frame = self.source.read()
         if frame is not None:
@@ -727,11 +784,17 @@ class HeadCamera:
         return self._last
 
     def mean_timings(self) -> dict[str, float]:
-        """Each stage's mean time per frame pair read by ``camera()``, ms (not the first, read at start)."""
-        n = max(1, self.frames - 1)
-        return {key: total / n for key, total in self.timing_totals.items()}
+        """Each stage's mean time per frame pair read by ``camera()`` (or the thread), ms (not the
+        first, read at start)."""
+        with self._lock:
+            n = max(1, self.frames - 1)
+            return {key: total / n for key, total in self.timing_totals.items()}
 
     def close(self) -> None:
+        """Stop the thread (if any), then the camera."""
+        self._stop.set()
+        if self.thread is not None:
+            self.thread.join(timeout=2.0)
         self.source.close()
 
 
