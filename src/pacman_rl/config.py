@@ -395,6 +395,21 @@ class HandoverCfg:
 
 
 @dataclass
+class WalkingCfg:
+    """Walking-dodge worlds (``configs/link_cbf_state_walking.yaml``): the robot walks on velocity
+    commands when the ball comes, and one policy both walks and dodges. In this share of the
+    thrown-at worlds the command of the observation is a random velocity command (``env.walk``'s
+    ranges, a new one every ``env.walk.resample_time``), given throughout, throws included; the
+    policy is rewarded for tracking it (``env.walk``'s tracking weights and length scale) outside
+    the trial windows, and by the dodge terms (distance to core, the barrier rows) inside them; the
+    rows that ask a robot to stand at its station (station hold, stillness and action rate when
+    safe) are off in these worlds. The throws lead the walking robot (``env.throws``)."""
+
+    fraction: float = 0.0
+    """Share of the thrown-at worlds that walk on commands (0: none, the paper's recipe)."""
+
+
+@dataclass
 class RandomizationCfg:
     """Training-time physics and sensor randomisation (SPEC §7); ``pacman-eval`` turns it off."""
 
@@ -511,6 +526,7 @@ class EnvCfg:
     rewards: RewardCfg = field(default_factory=RewardCfg)
     home: HomeCfg = field(default_factory=HomeCfg)
     handover: HandoverCfg = field(default_factory=HandoverCfg)
+    walking: WalkingCfg = field(default_factory=WalkingCfg)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
     walk: WalkCfg = field(default_factory=WalkCfg)
 
@@ -1003,6 +1019,8 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.handover.fraction", env.handover.fraction == 0 or bool(env.handover.walk_policy),
          "needs env.handover.walk_policy: the walk policy's export (e.g. policies/walk), or a list of them"),
         ("env.handover.wander_fraction", 0 <= env.handover.wander_fraction <= 1, unit),
+        ("env.walking.fraction", 0 <= env.walking.fraction <= 1, unit),
+        ("env.walking.fraction", env.walking.fraction == 0 or env.task == "dodge", "is for the dodge task"),
         ("env.handover.fraction", env.handover.fraction == 0 or (env.task == "dodge" and t.learner != "sac"),
          "needs a dodge cell trained by PPO or DAgger (SAC's replay keeps the policy's own actions, not the "
          "walk policy's)"),

@@ -90,20 +90,48 @@ class _Policy:
             return self.module(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))[0].numpy().astype(np.float64)
 
 
+def goto_commands(xy, yaw: float, home_xy, home_yaw: float) -> np.ndarray:
+    """The go-to controller's command toward the station (``switch.goto_command``), for one robot:
+    the walking-dodge policy's command source when nobody holds a joystick."""
+    from pacman_rl.switch import goto_command
+
+    t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1)  # noqa: E731
+    return goto_command(t(xy), torch.tensor([yaw], dtype=torch.float32), t(home_xy),
+                        torch.tensor([home_yaw], dtype=torch.float32))[0].double().numpy()
+
+
+def constant_command(vx: float, vy: float, wz: float):
+    """A command source that always gives (vx, vy, ωz) (a joystick held still)."""
+    command = np.array([vx, vy, wz], dtype=np.float64)
+    return lambda xy, yaw, home_xy, home_yaw: command
+
+
 class DeployLoop:
     """Drive ``backend`` with the dodge policy at ``policy`` (and a walk policy between throws).
 
     ``pose_source``: where the base is for the walk home; default: the backend's ground truth
     (``BASE_POSE``) where it has one, else ``LegOdometry``. ``clock`` (s) times each step and
     ``sleep`` fills the rest of its period; tests pass a fake pair.
+
+    ``commands`` (one policy that walks and dodges, no walk policy): a callable ``(xy (2,), yaw,
+    home_xy (2,), home_yaw) → (vx, vy, ωz)`` giving the body-frame velocity command of each step's
+    observation (a joystick on the G1; ``goto_commands`` walks the robot back to where it started);
+    the policy acts alone throughout and no switch is made. Without it and without a walk policy
+    the command is zero (the paper's dodge policy standing).
     """
 
     def __init__(self, policy, backend: RobotBackend, walk_policy=None, realtime: bool = True, recorder=None,
                  pose_source: PoseSource | None = None, clock=time.perf_counter, sleep=time.sleep,
                  ball_source: str = "truth", estimator_cfg: EstimatorCfg | None = None,
-                 barrier_filter: bool = False, handover: str = "throw"):
+                 barrier_filter: bool = False, handover: str = "throw", commands=None):
         self.dodge = _Policy(policy)
         self.walk = _Policy(walk_policy) if walk_policy is not None else None
+        if commands is not None and self.walk is not None:
+            raise ValueError("a command source is for one policy that walks and dodges: give no --walk-policy")
+        self.commands = commands
+        """The velocity command of the one walking-dodge policy (None: zero)."""
+        self.command = np.zeros(3)
+        """This step's command in the policy's observation."""
         self.backend = backend
         self.meta = self.dodge.meta
         check_capabilities(self.meta, backend, ball_source, barrier_filter)
@@ -188,7 +216,7 @@ class DeployLoop:
         image = self.backend.camera() if (self.camera or self.estimator is not None) else None
         frame = self._depth_frame(image, state.stamp)
         walking = self.walk is not None
-        if walking or self.estimator is not None:
+        if walking or self.estimator is not None or self.commands is not None:
             if not self._started:
                 self.pose.reset(state)
             xy, yaw = self.pose.update(state)
@@ -213,8 +241,10 @@ class DeployLoop:
             live = (seen if seen is not None else ball).live
             self.switch.update(torch.tensor([live]), pos, yaw_t, home, home_yaw)
             self.stats.switches += int(self.switch.mode[0]) != before
+        if self.commands is not None:
+            self.command = np.asarray(self.commands(xy, yaw, self.home_xy, self.home_yaw), dtype=np.float64)
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
-        obs = build(self._terms(state, np.zeros(3), self.dodge, ball), frame)
+        obs = build(self._terms(state, self.command, self.dodge, ball), frame)
         a_dodge = self.dodge.act(obs)
         action = a_dodge
         if walking:

@@ -150,11 +150,14 @@ class DodgeEnv(VecEnv):
         """(N,) hand-over worlds: which walk policy of the pool (``env.handover.walk_policy``) this episode has."""
         self.wander_world = torch.zeros(n, dtype=torch.bool, device=dev)
         """(N,) hand-over worlds whose walk policy walks on random commands (``env.handover.wander_fraction``)."""
-        self.wander_command = torch.zeros(n, 3, device=dev)
-        self._wander_timer = torch.zeros(n, device=dev)
+        self.walking_world = torch.zeros(n, dtype=torch.bool, device=dev)
+        """(N,) worlds whose policy walks on random commands and dodges (``env.walking``)."""
+        self.random_command = torch.zeros(n, 3, device=dev)
+        """(N, 3) the random velocity command of the wandering and walking worlds (``env.walk``'s draws)."""
+        self._random_command_timer = torch.zeros(n, device=dev)
         from pacman_rl.envs.walk import command_ranges
 
-        self._wander_range = command_ranges(env.walk, dev)
+        self._command_ranges = command_ranges(env.walk, dev)
 
         self.collapse_time = torch.zeros(n, **f32)
         self.reset_qpos = self.sim.default_qpos.expand(n, -1).clone()
@@ -458,33 +461,35 @@ class DodgeEnv(VecEnv):
         regime's go-to controller writes them). ``tick``: a control step has passed since the last
         call (command timers run; the P-controller has none)."""
         hc = self.cfg.env.home
-        if hc.fraction <= 0 and not self.walk_policies:
+        if hc.fraction <= 0 and not self.walk_policies and self.cfg.env.walking.fraction <= 0:
             return
         st = self._state()
         pos, yaw = st["pelvis_pos_w"][:, :2], st["yaw"]
         cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, hc.kp, hc.kp, self._home_limits, hc.max_lin_vel)
         cmd = torch.where(self.home_world.unsqueeze(-1), cmd, torch.zeros_like(cmd))
+        if self.cfg.env.handover.wander_fraction > 0 or self.cfg.env.walking.fraction > 0:
+            self._draw_random_commands(reset, tick)
         if self.walk_policies:  # the walk policy of a hand-over world: the deploy loop's go-to command,
             # or a wandering world's random command
             walk_cmd = goto_command(pos, yaw, self.home_xy, self.home_yaw, limits=self._goto_limits)
-            if self.cfg.env.handover.wander_fraction > 0:
-                self._wander(reset, tick)
-                walk_cmd = torch.where(self.wander_world.unsqueeze(-1), self.wander_command, walk_cmd)
+            walk_cmd = torch.where(self.wander_world.unsqueeze(-1), self.random_command, walk_cmd)
             cmd = torch.where(self.walk_acting.unsqueeze(-1), walk_cmd, cmd)
+        cmd = torch.where(self.walking_world.unsqueeze(-1), self.random_command, cmd)
         self.commands.copy_(cmd)
 
-    def _wander(self, reset: torch.Tensor, tick: bool) -> None:
-        """The random commands of the wandering hand-over worlds: a new one where the episode
-        restarts or the current one has been held its time (``env.walk``: ranges, hold times)."""
+    def _draw_random_commands(self, reset: torch.Tensor, tick: bool) -> None:
+        """The random commands of the wandering hand-over worlds and the walking worlds: a new one
+        where the episode restarts or the current one has been held its time (``env.walk``: ranges,
+        hold times)."""
         from pacman_rl.envs.walk import walk_commands
 
         if tick:
-            self._wander_timer -= self.dt
-        new = reset | (self._wander_timer <= 0.0)
+            self._random_command_timer -= self.dt
+        new = reset | (self._random_command_timer <= 0.0)
         cmd, hold = walk_commands(torch.rand(self.num_envs, 5, generator=self.gen, device=self.device),
-                                  self._wander_range, self.cfg.env.walk)
-        self.wander_command.copy_(torch.where(new.unsqueeze(-1), cmd, self.wander_command))
-        self._wander_timer.copy_(torch.where(new, hold, self._wander_timer))
+                                  self._command_ranges, self.cfg.env.walk)
+        self.random_command.copy_(torch.where(new.unsqueeze(-1), cmd, self.random_command))
+        self._random_command_timer.copy_(torch.where(new, hold, self._random_command_timer))
 
     def _trials(self, hit, fall, fire, done, live) -> dict[str, torch.Tensor]:
         """Learning-curve bookkeeping: each throw's trial runs from its launch until a hit, a fall or
@@ -612,6 +617,10 @@ class DodgeEnv(VecEnv):
             self.wander_world.copy_(torch.where(mask, wander, self.wander_world))
             self.dodge_steps_left.masked_fill_(mask, 0)
             thrown_at = thrown_at & ~hand  # a hand-over world's walking home is the walk policy's
+        if env.walking.fraction > 0:  # walking worlds walk on their own commands: not home worlds
+            walking = thrown_at & (torch.rand(n, generator=self.gen, device=dev) < env.walking.fraction)
+            self.walking_world.copy_(torch.where(mask, walking, self.walking_world))
+            thrown_at = thrown_at & ~walking
         home = thrown_at & (torch.rand(n, generator=self.gen, device=dev) < env.home.fraction)
         self.home_world.copy_(torch.where(mask, home, self.home_world))
         if self.randomize:
@@ -657,14 +666,16 @@ class DodgeEnv(VecEnv):
         w = self.cfg.env.rewards
         rc = self.cfg.env.rewards
         env = self.cfg.env
+        standing = lambda: ~self.walking_world  # noqa: E731  (the station rows: not for walking worlds)
+        dodging = lambda: ~self.walking_world | self.trial_open  # noqa: E731  (the dodge terms: in their trials)
         table = {
-            "distance_to_core": (w.distance_to_core, lambda s: R.distance_to_core(
+            "distance_to_core": (w.distance_to_core, lambda s: dodging() * R.distance_to_core(
                 s["ball_pos_w"], s["pelvis_pos_w"], s["base_lin_vel_w"][:, :2])),
-            "station_hold": (w.station_hold, lambda s: R.station_hold(
+            "station_hold": (w.station_hold, lambda s: standing() * R.station_hold(
                 s["pelvis_pos_w"][:, :2], self.home_xy, rc.station_sigma)),
-            "stillness_when_safe": (w.stillness_when_safe, lambda s: R.stillness_when_safe(
+            "stillness_when_safe": (w.stillness_when_safe, lambda s: standing() * R.stillness_when_safe(
                 s["throw"], s["base_lin_vel_w"][:, :2])),
-            "action_rate_when_safe": (w.action_rate_when_safe, lambda s: R.action_rate_when_safe(
+            "action_rate_when_safe": (w.action_rate_when_safe, lambda s: standing() * R.action_rate_when_safe(
                 s["throw"], self.actions, self.last_actions)),
             "base_height": (w.base_height, lambda s: R.base_height(
                 s["pelvis_pos_w"][:, 2], env.base_height_target, rc.base_height_sigma)),
@@ -684,6 +695,13 @@ class DodgeEnv(VecEnv):
                 self.commands, rotate_inverse(s["quat"], s["base_lin_vel_w"]), 1.0))
             table["track_ang_vel"] = (w.track_ang_vel, lambda s: self.home_world * R.track_ang_vel(
                 self.commands, s["base_ang_vel_b"], math.pi**2))
+        if env.walking.fraction > 0:  # the walking worlds track their command outside the trial windows
+            wc = env.walk
+            tracking = lambda: self.walking_world & ~self.trial_open  # noqa: E731
+            table["walk_track_lin_vel"] = (wc.track_lin_vel, lambda s: tracking() * R.track_lin_vel(
+                self.commands, rotate_inverse(s["quat"], s["base_lin_vel_w"]), wc.tracking_sigma))
+            table["walk_track_ang_vel"] = (wc.track_ang_vel, lambda s: tracking() * R.track_ang_vel(
+                self.commands, s["base_ang_vel_b"], wc.tracking_sigma))
         if env.barrier in ("link_cbf", "joint_cbf", "joint_cbf_filter"):  # joint_cbf keeps the Link-CBF row
             table["link_cbf"] = (w.link_cbf, lambda s: self.link_cbf.r_clear)
         if env.barrier in ("joint_cbf", "joint_cbf_filter"):

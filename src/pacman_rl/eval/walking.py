@@ -78,11 +78,11 @@ def walking_plan(worlds: int, steps: int, rounds: int, seed: int, walk_cfg, dt: 
     gap = round(WALK_BEFORE_THROW_S / dt)
     if rounds > 0:
         slot = (steps - first) // rounds
-        if slot < TRIAL_STEPS + gap:
+        if slot <= TRIAL_STEPS + gap:
             need = (first + rounds * (TRIAL_STEPS + gap)) * dt
             raise ValueError(f"walking regime: {rounds} throws per world need at least {need:.1f} s of walking "
                              f"(--seconds), got {steps * dt:.1f}")
-        offset = torch.floor(torch.rand(worlds, rounds, generator=gen) * (slot - TRIAL_STEPS - gap + 1)).long()
+        offset = torch.floor(torch.rand(worlds, rounds, generator=gen) * (slot - TRIAL_STEPS - gap)).long()
         throw_steps = first + slot * torch.arange(rounds) + gap + offset
     else:
         throw_steps = torch.zeros(worlds, 0, dtype=torch.long)
