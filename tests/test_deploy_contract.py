@@ -196,6 +196,60 @@ def test_throw_handover_walks_back_then_holds_a_zero_command():
         ModeSwitch(1, 0.02, handover="blend")
 
 
+# ---------------------------------------------------------------------------- the published exports
+
+
+def _published_exports() -> list:
+    """Every export folder (``policy.pt`` + ``policy.json``) under ``policies/`` and ``results/``."""
+    found = {p.parent for root in ("policies", "results") for p in (PROJECT_ROOT / root).rglob("policy.pt")}
+    return sorted(p for p in found if (p / "policy.json").is_file())
+
+
+def test_every_published_export_runs_as_plain_torchscript():
+    """The export is the contract for anyone who loads it without this package: every published
+    export runs with a plain ``torch.jit.load(path)(obs)`` on float32 observations (its weights
+    stored in fp32, as ``policy.json`` says) and gives exactly what ``contract.load_policy`` gives;
+    every published ``resume.pt`` reads back against the export beside it."""
+    import json
+
+    from pacman_rl.contract import EXPORT_WEIGHTS, load_policy
+    from pacman_rl.rl.checkpoint import read_checkpoint
+
+    exports = _published_exports()
+    assert PROJECT_ROOT / "policies" / "link_cbf_state" / "export" in exports, exports
+    for folder in exports:
+        meta = json.loads((folder / "policy.json").read_text())
+        plain = torch.jit.load(str(folder / "policy.pt"))
+        floats = {str(v.dtype) for v in plain.state_dict().values() if v.is_floating_point()}
+        assert floats == {"torch.float32"} and meta["weights"] == EXPORT_WEIGHTS == "float32", (folder, floats)
+        obs = torch.randn(3, meta["obs_dim"], generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            got = plain(obs)
+            assert got.shape == (3, 29) and torch.equal(got, load_policy(folder)[0](obs)), folder
+    for resume in [*(PROJECT_ROOT / "policies").glob("*/resume.pt"), *(PROJECT_ROOT / "results").rglob("resume.pt")]:
+        assert read_checkpoint(resume)["iter"] >= 0, resume
+
+
+def test_an_older_fp16_export_still_loads(tmp_path):
+    """An export written with fp16 weights (the format before, observation normaliser in fp32):
+    ``load_policy`` runs it in fp32, giving the fp32 export of the same numbers' actions."""
+    from pacman_rl.contract import load_policy
+
+    source = PROJECT_ROOT / "policies" / "link_cbf_state" / "export"
+    old = tmp_path / "old"
+    shutil.copytree(source, old)
+    module = torch.jit.load(str(source / "policy.pt"))
+    for name, child in module.named_children():
+        if "normalizer" not in name:
+            child.half()
+    module.save(str(old / "policy.pt"))
+    obs = torch.randn(4, 390, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        fp16_as_fp32 = load_policy(old)[0](obs)
+        module.float()
+        torch.testing.assert_close(fp16_as_fp32, module(obs), rtol=0, atol=0)
+
+
 # ---------------------------------------------------------------------------- no simulator on the robot
 
 

@@ -199,7 +199,7 @@ def test_sampled_style_reward_comes_from_the_current_discriminator():
 
 def test_sac_resume_round_trips(tmp_path):
     """Train 3 SAC iterations, resume from ``latest.pt`` (exact) and from ``resume.pt`` (the actor
-    in fp16, critics in int8, target critics rebuilt as copies of the critics, no optimiser
+    from the fp32 export, critics in int8, target critics rebuilt as copies of the critics, no optimiser
     state): counters, temperature and networks come back."""
     run = tmp_path / "run"
     train("link_cbf_state.yaml", [*TINY_SAC, "train.amp=true", "train.max_iterations=3"], run_dir=str(run))

@@ -63,12 +63,10 @@ def test_export_reproduces_the_training_policy(state_run):
     with torch.no_grad():
         expect = runner.alg.get_policy()(obs)  # deterministic mean action
         got = module(obs["actor"])
-        assert got.shape == (8, 29) and meta["weights"] == "float16"
-        torch.testing.assert_close(got, expect, atol=5e-3, rtol=0)  # the export keeps its weights in fp16
-        for name, param in runner.alg.actor.named_parameters():  # ... and is exactly the policy so rounded
-            if "normalizer" not in name:
-                param.copy_(param.half().float())
-        torch.testing.assert_close(got, runner.alg.get_policy()(obs), atol=1e-6, rtol=1e-6)
+        assert got.shape == (8, 29) and meta["weights"] == "float32"
+        torch.testing.assert_close(got, expect, atol=1e-6, rtol=1e-6)  # the export keeps its weights in fp32
+        plain = torch.jit.load(str(state_run / "export" / "policy.pt"))  # ... and runs without load_policy
+        assert torch.equal(plain(obs["actor"]), got)
 
 
 def test_resume_continues_iterations_and_optimiser(state_run, tmp_path):
@@ -148,8 +146,9 @@ def test_compact_resume_round_trips(tmp_path):
     """Train 2 iterations and save; resume from ``resume.pt`` into a fresh run: the next
     iteration's actions, and what its PPO losses are made of (per-sample values and probability
     ratios of the stored actions), match the uninterrupted run's on the same rollout up to the
-    file's rounding (the actor in fp16, the critic in int8 with per-row scales). (The optimiser
-    state is not in the file: the update's later minibatch steps differ by Adam's fresh moments.)"""
+    file's rounding (the actor's weights exact, from the fp32 export; its action std in fp16, the
+    critic in int8 with per-row scales). (The optimiser state is not in the file: the update's
+    later minibatch steps differ by Adam's fresh moments.)"""
     from pacman_rl.config import load_config
     from pacman_rl.envs.dodge import DodgeEnv
     from pacman_rl.rl.train import RESUME_LIMIT_BYTES, PacmanRunner, rsl_rl_config
@@ -172,7 +171,7 @@ def test_compact_resume_round_trips(tmp_path):
     with torch.inference_mode():
         for _ in range(cfg.train.num_steps_per_env):
             mean_a, mean_b = alg_a.get_policy()(obs), alg_b.get_policy()(obs)
-            torch.testing.assert_close(mean_b, mean_a, atol=2e-3, rtol=0)  # fp16 weights
+            torch.testing.assert_close(mean_b, mean_a, atol=1e-6, rtol=0)  # the fp32 export's weights
             obs, rew, done, extras = env_a.step(alg_a.act(obs))
             alg_a.process_env_step(obs, rew, done, extras)
         alg_a.compute_returns(obs)
@@ -181,14 +180,14 @@ def test_compact_resume_round_trips(tmp_path):
         (values_b, ratios_b), (values_a, ratios_a) = _ppo_batch_terms(alg_b, batch), _ppo_batch_terms(alg_a, batch)
     print(f"resumed values within {float((values_b - values_a).abs().max()):.2e}, "
           f"ratios within {float((ratios_b - ratios_a).abs().max()):.2e}")
-    torch.testing.assert_close(ratios_b, ratios_a, rtol=1e-2, atol=1e-3)  # the fp16 actor
+    torch.testing.assert_close(ratios_b, ratios_a, rtol=1e-2, atol=1e-3)  # the action std in fp16
     torch.testing.assert_close(values_b, values_a, rtol=0, atol=1e-2)  # the int8 critic
     ckpt = torch.load(resume, weights_only=False)
     assert "optimizer_state_dict" not in ckpt and ckpt["critic_state_dict"]["mlp.0.weight"]["int8"].dtype == torch.int8
-    # the policy's weights are not repeated: they are the fp16 export's, written with it
+    # the policy's weights are not repeated: they are the fp32 export's, written with it
     assert "mlp.0.weight" in ckpt["acting_export"]["entries"] and "mlp.0.weight" not in ckpt["actor_state_dict"]
     export = tmp_path / "a" / "export" / "policy.pt"
-    assert torch.jit.load(str(export)).state_dict()["mlp.0.weight"].dtype == torch.float16
+    assert torch.jit.load(str(export)).state_dict()["mlp.0.weight"].dtype == torch.float32
     from pacman_rl.rl.checkpoint import read_checkpoint
 
     export.rename(export.with_suffix(".moved"))

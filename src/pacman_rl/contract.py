@@ -243,10 +243,12 @@ def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iterations: int) ->
     }
 
 
-EXPORT_WEIGHTS = "float16"
-"""The exported weights' storage type: every network but the observation normaliser in fp16
-(half the file, so every cell of the grid fits in the repository); ``load_policy`` casts them to
-fp32, in which the policy runs. Call ``.float()`` after a plain ``torch.jit.load``."""
+EXPORT_WEIGHTS = "float32"
+"""The exported weights' storage type: fp32 throughout, the type the policy runs in, so a plain
+``torch.jit.load(path)(obs)`` on float32 observations runs it without this package (the export is
+the contract for anyone who loads it). Exports written before this (``policy.json`` ``weights``
+``float16``: every network but the observation normaliser in fp16) still load: ``load_policy``
+casts them to fp32."""
 
 
 def export_policy(actor, out_dir: Path, metadata: dict) -> torch.jit.ScriptModule:
@@ -254,10 +256,7 @@ def export_policy(actor, out_dir: Path, metadata: dict) -> torch.jit.ScriptModul
     ``EXPORT_WEIGHTS``) and ``out_dir/policy.json``; returns the module as written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    module = torch.jit.script(actor.as_jit().to("cpu").eval())
-    for name, child in module.named_children():
-        if "normalizer" not in name:  # its running statistics keep fp32 (tiny variances)
-            child.half()
+    module = torch.jit.script(actor.as_jit().to("cpu").eval()).float()
     atomic_write(out_dir / "policy.pt", lambda p: module.save(str(p)))
     meta = {**metadata, "weights": EXPORT_WEIGHTS}
     atomic_write(out_dir / "policy.json", lambda p: p.write_text(json.dumps(meta, indent=1)))
@@ -302,7 +301,7 @@ def load_policy(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
     if meta.get("format") != POLICY_FORMAT:
         raise ValueError(f"{meta_path}: unknown format {meta.get('format')!r}, expected {POLICY_FORMAT}")
     try:
-        module = torch.jit.load(str(path), map_location="cpu").float()  # fp16-stored weights run in fp32
+        module = torch.jit.load(str(path), map_location="cpu").float()  # an older export's fp16 weights: fp32
     except Exception as err:  # noqa: BLE001 - truncated or not a TorchScript archive
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ValueError(f"cannot load policy {path} (truncated or not a TorchScript export?): {first}") from None
