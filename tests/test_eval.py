@@ -228,3 +228,23 @@ def test_throw_handover_walk_until_the_throw_then_the_dodge_policy_alone(tmp_pat
         assert weight[k:trial_end] == [1.0] * (trial_end - k)  # the dodge policy alone from the throw's step
         first = seen[k][last_action.start : last_action.stop]
         assert torch.allclose(first, torch.full_like(first, -0.05))  # 4 frames of the walk policy's actions
+
+
+def test_camera_perturbations_parse_and_map_onto_the_trained_camera():
+    from pacman_rl.eval.camera import parse_perturbations, perturbation_overrides
+
+    assert parse_perturbations(["pitch=-3,0,3", "fovy=-5,5"]) == {"pitch": [-3.0, 0.0, 3.0], "fovy": [-5.0, 5.0]}
+    with pytest.raises(ValueError, match="AXIS one of pitch, yaw, roll, fovy, x, y, z"):
+        parse_perturbations(["tilt=3"])
+    with pytest.raises(ValueError, match="must be numbers"):
+        parse_perturbations(["pitch=a,b"])
+    meta = {"depth": {"pitch": 20.0, "fovy": 54.0}}
+    sets = dict(s.split("=", 1) for s in perturbation_overrides("pitch", 3.0, meta))
+    assert float(sets["sim.camera_pitch"]) == 23.0 and float(sets["sim.camera_fovy"]) == 54.0
+    sets = dict(s.split("=", 1) for s in perturbation_overrides("fovy", -5.0, meta))
+    assert abs(float(sets["sim.camera_fovy"]) - 51.3) < 1e-9 and float(sets["sim.camera_pitch"]) == 20.0
+    sets = dict(s.split("=", 1) for s in perturbation_overrides("z", 2.0, meta))
+    assert sets["sim.camera_offset"] == "[0.0,0.0,0.02]"
+    with pytest.raises(SystemExit) as exit_:
+        cli.eval_main(["--policy", "statue", "--camera-perturb", "pitch=3", "--throws", "2", "--device", "cpu"])
+    assert exit_.value.code == 2

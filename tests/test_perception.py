@@ -261,3 +261,71 @@ def test_gimbal_follows_the_ball_within_its_limits():
         assert angle == pytest.approx(expect, abs=0.02)
     idle = gimbal_target(sim.xpos[:, torso], sim.xquat[:, torso], torch.zeros(2, 3), ~ALL2, cfg.sim)
     assert (idle == 0).all()  # nominal when no ball is in flight
+
+
+def test_a_randomised_camera_is_drawn_per_world_from_the_seed_and_off_in_evaluation():
+    """env.camera mount/fovy noise: each world its own camera pose and field of view within the
+    bounds, the same draws from the same seed, new ones at a reset, none in evaluation; the renders
+    follow: one ball, different pixels in different worlds."""
+    sets = ("env.perception=fixed_camera", "env.camera.mount_position_noise=0.02",
+            "env.camera.mount_angle_noise=3.0", "env.camera.fovy_noise=0.05", "env.throws.standing_fraction=1.0",
+            "env.reset_yaw=false", "env.reset_joint_noise=0.0", "env.reference_init=0.0")
+    env = DodgeEnv(cpu_config(6, *sets, "seed=5"), freeze_robot=True)
+    twin = DodgeEnv(cpu_config(6, *sets, "seed=5"), freeze_robot=True)
+    sim, cam = env.sim, env.sim.index.camera
+    nominal = build_model(env.cfg.sim)
+    pos0, fovy0 = torch.tensor(nominal.cam_pos[cam], dtype=torch.float32), float(nominal.cam_fovy[cam])
+    assert sim.cam_pos.shape[0] == 6 and torch.equal(sim.cam_pos, twin.sim.cam_pos)
+    assert torch.equal(sim.cam_quat, twin.sim.cam_quat) and torch.equal(sim.cam_fovy, twin.sim.cam_fovy)
+    dp = (sim.cam_pos[:, cam] - pos0).abs()
+    assert dp.max() <= 0.02 + 1e-6 and dp.max() > 0.005 and len(set(dp[:, 0].tolist())) == 6
+    ratio = sim.cam_fovy[:, cam] / fovy0
+    assert (ratio - 1).abs().max() <= 0.05 + 1e-6 and (ratio - 1).abs().max() > 0.01
+    q0 = torch.tensor(nominal.cam_quat[cam], dtype=torch.float32)
+    turned = torch.rad2deg(2 * torch.acos((sim.cam_quat[:, cam] @ q0).abs().clamp(max=1.0)))
+    assert turned.max() <= math.sqrt(3) * 3.0 + 1e-3 and turned.min() > 0.1
+    before = sim.cam_pos.clone()
+    env._reset(torch.tensor([True, False, False, False, False, False]))
+    assert not torch.equal(sim.cam_pos[0], before[0]) and torch.equal(sim.cam_pos[1:], before[1:])
+    # the render follows each world's camera: one ball on world 0's optical axis, six images
+    sim.forward()
+    axis = sim.cam_xmat[0, cam].reshape(3, 3) @ torch.tensor([0.0, 0.0, -1.0])
+    ahead = (sim.cam_xpos[0, cam] + 1.5 * axis).expand(6, 3)  # near: it covers pixel centres at 16 × 9
+    _place_ball(sim, ahead)
+    frames = env.perception.camera.render()
+    assert (frames < 5.0).flatten(1).any(-1).all()
+    assert len({tuple((f < 5.0).flatten().nonzero().flatten().tolist()) for f in frames}) > 1
+    from pacman_rl.eval.trials import PolicyAdapter, eval_config
+
+    ev = eval_config(PolicyAdapter("statue", "fixed_camera"), 2, "cpu", 0, list(sets[1:4]))
+    assert not ev.env.camera.randomize and not DodgeEnv(ev, freeze_robot=True).sim.camera_per_world
+
+
+def test_a_pitched_camera_moves_the_ball_in_the_image_as_its_geometry_says():
+    """``sim.camera_pitch`` +3° (a ``--camera-perturb`` point): a ball on the trained camera's
+    optical axis appears f·tan 3° pixels lower (f the focal length in pixels); ``sim.camera_yaw``
+    +3° moves it f·tan 3° to the right; ``sim.camera_fovy`` −5 % moves a ball off the axis outward."""
+    rows, cols = {}, {}
+    for name, sets in (("trained", []), ("pitch", ["sim.camera_pitch=23.0"]), ("yaw", ["sim.camera_yaw=3.0"])):
+        perc, cfg = _camera(2, supersample=4, **{})
+        if sets:
+            c2 = cpu_config(2, "env.camera.supersample=4", "env.camera.randomize=false", "env.perception=fixed_camera",
+                            *sets)
+            sim = BatchedSim(build_model(c2.sim), 2, "cpu")
+            sim.set_ball_radius(ALL2, torch.full((2,), RADIUS))
+            sim.forward()
+            perc = Perception(c2.env, c2.sim, sim, torch.Generator().manual_seed(0))
+        if name == "trained":
+            cam, mat = _cam_pose(perc.sim)
+            axis = cam + 2.5 * (mat @ torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64))
+        _place_ball(perc.sim, axis.expand(2, 3))
+        full = perc.camera.render_full()[0]
+        ball = (full < 5.0).nonzero().double()
+        weight = 1.0 / full[full < 5.0].double()
+        rows[name] = float((ball[:, 0] * weight).sum() / weight.sum())
+        cols[name] = float((ball[:, 1] * weight).sum() / weight.sum())
+    f = 0.5 * 36 / math.tan(math.radians(27.0))
+    shift = f * math.tan(math.radians(3.0))  # 1.85 px at 64 × 36
+    assert abs(rows["pitch"] - rows["trained"] - shift) < 0.35, rows
+    assert abs(cols["yaw"] - cols["trained"] + shift) < 0.35 or abs(cols["yaw"] - cols["trained"] - shift) < 0.35
+    assert abs(cols["pitch"] - cols["trained"]) < 0.2 and abs(rows["yaw"] - rows["trained"]) < 0.35

@@ -48,6 +48,22 @@ def _run(fn, args, precheck=None, interrupted: str = "interrupted (Ctrl-C)") -> 
         raise SystemExit(130) from None
 
 
+def run_script(main) -> None:
+    """``python scripts/<name>.py``: ``main()`` failing as the console scripts do: an expected
+    failure (a bad config, override or flag value, a missing file, no CUDA device) one line on
+    stderr with exit code 2, a Ctrl-C one line with exit code 130, never a traceback of them."""
+    try:
+        from pacman_rl.deploy.realsense import CameraError
+
+        main()
+    except (ConfigError, FileNotFoundError, FileExistsError, ValueError, CameraError, NotImplementedError) as err:
+        _fail(_first_line(err))
+    except KeyboardInterrupt:
+        sys.stdout.flush()
+        print("interrupted (Ctrl-C)", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
+
+
 def _first_line(err: BaseException) -> str:
     return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
@@ -132,6 +148,11 @@ def _positive_float(text: str) -> float:
     return value
 
 
+ScriptParser, positive_float = _Parser, _positive_float
+positive_int, non_negative_int = _positive_int, _non_negative_int
+"""The one-line argparse and its number types, for ``scripts/`` (with ``run_script``)."""
+
+
 def train_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="pacman-train", description="Train a dodge (or walk) policy with PPO or SAC (each with the "
                  "AMP motion prior), or distil a state teacher into a camera student by DAgger; or continue a run.")
@@ -161,23 +182,29 @@ def train_main(argv=None) -> None:
 
         check_quickly(args.config, args.set, args.resume)
 
-    _run(run, train_parser().parse_args(argv), precheck,
-         "interrupted (Ctrl-C) before training began: nothing was written")
-    _exit_if_cuda()
+    try:
+        _run(run, train_parser().parse_args(argv), precheck,
+             "interrupted (Ctrl-C) before training began: nothing was written")
+    except SystemExit as end:  # a stopped run (130 for a Ctrl-C, saved) or a failure
+        _exit_if_cuda(end.code)
+        raise
+    _exit_if_cuda(0)
 
 
-def _exit_if_cuda() -> None:
-    """End a finished CUDA process without interpreter teardown. On an H200, finished training
-    processes (checkpoint, export and tensorboard log already closed) often hung in teardown
-    until killed; everything worth keeping is on disk, so skip the finalizers."""
+def _exit_if_cuda(code) -> None:
+    """End a CUDA process without interpreter teardown, with exit code ``code``. On an H200,
+    finished training processes (checkpoint, export and tensorboard log already closed) often
+    hung in teardown until killed; everything worth keeping is on disk, so skip the finalizers."""
     import os
 
+    if "torch" not in sys.modules:  # failed before torch: nothing to tear down
+        return
     import torch
 
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(0)
+        os._exit(0 if code is None else code if isinstance(code, int) else 1)
 
 
 def eval_main(argv=None) -> None:
@@ -219,6 +246,10 @@ def eval_main(argv=None) -> None:
     ap.add_argument("--gimbal-aim", default=None, choices=["oracle", "tracker"],
                     help="a gimbal policy's aim: the true ball (oracle) or the estimate from the gimbal camera's own "
                          "depth (tracker); default: the one it was trained with (policy.json)")
+    ap.add_argument("--camera-perturb", nargs="+", default=None, metavar="AXIS=V1,V2,...",
+                    help="a camera policy under fixed camera perturbations, one axis at a time, on the reset "
+                         "regime's throws: pitch / yaw / roll (degrees), fovy (%%), x / y / z (cm on the mount), e.g. "
+                         "pitch=-3,0,3 fovy=-5,0,5; writes camera_sweep.md / .csv / .png to --out")
     ap.add_argument("--camera-noise", default="off", choices=["off", "train"],
                     help="a camera policy's depth: clean (off, the paper's benchmark) or with the training's "
                          "randomisation (train: dropout, depth noise, edge flicker, wobbling clutter; seeded)")
@@ -237,6 +268,17 @@ def eval_main(argv=None) -> None:
         if args.throws == 0 and args.regime != "walking":
             raise ValueError("--throws 0 is for the walking regime of a walk policy alone (--regime walking "
                              "--walk-policy DIR); the other regimes need at least one throw")
+        if args.camera_perturb is not None:
+            from pacman_rl.eval.camera import parse_perturbations, run_camera_sweep
+
+            if args.policy is None:
+                raise ValueError("--camera-perturb needs --policy (a camera policy's export)")
+            axes = parse_perturbations(args.camera_perturb)
+            out = args.out or "camera_sweep"
+            run_camera_sweep(args.policy, axes, args.throws, args.seed, args.device, out, args.camera_noise,
+                             args.num_envs)
+            print(f"wrote {out}/camera_sweep.md, camera_sweep.csv, camera_sweep.png")
+            return
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
@@ -311,11 +353,14 @@ def play_main(argv=None) -> None:
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
-        from pacman_rl.contract import load_policy, trained_with
+        from pacman_rl.contract import check_export_role, load_policy, trained_with
         from pacman_rl.deploy.loop import DeployLoop
         from pacman_rl.envs.launcher import seeded_throws
 
         meta = load_policy(args.policy)[1]
+        check_export_role(meta, args.policy, "--policy")
+        if args.walk_policy is not None:  # before a backend or a camera starts
+            check_export_role(load_policy(args.walk_policy)[1], args.walk_policy, "--walk-policy")
         _check_camera_flags(args)
         gimbal = meta.get("perception") == "gimbal"
         if args.gimbal_aim is not None and not gimbal:
@@ -359,6 +404,8 @@ def play_main(argv=None) -> None:
         times = [1.0 + args.every * k for k in range(args.throws)] if sim is not None else []
         stats = loop.run(args.seconds, seeded_throws(max(args.throws, 1), args.seed), times)
         print(stats.summary(), flush=True)
+        if stats.interrupted:  # ramped down and summed up, marked interrupted: still a Ctrl-C's exit code
+            raise SystemExit(130)
 
     _run(run, ap.parse_args(argv))
 

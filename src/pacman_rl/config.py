@@ -58,6 +58,13 @@ class SimCfg:
     """Head camera vertical field of view, degrees (ZED Mini at VGA; SPEC §2)."""
     camera_pitch: float = 20.0
     """Head camera upward pitch about the torso's y axis, degrees."""
+    camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Head camera position offset from its mount, m (torso frame: x forward, y left, z up); 0 is
+    the trained camera (a mount perturbation for ``pacman-eval --camera-perturb``)."""
+    camera_roll: float = 0.0
+    """Head camera roll about its viewing axis, degrees (a mount perturbation; 0 trained)."""
+    camera_yaw: float = 0.0
+    """Head camera yaw about the torso's z axis, degrees (a mount perturbation; 0 trained)."""
     gimbal_range: float = 30.0
     """Gimbal pitch range about the mount, ± degrees (used when the scene has the gimbal)."""
     motor_model: bool = True
@@ -149,6 +156,15 @@ class PerceptionCfg:
     """Standard deviation of Gaussian depth noise per ball pixel, m."""
     edge_flicker: float = 0.15
     """Probability per pixel bordering the ball that it flips to the ball's depth."""
+    mount_position_noise: float = 0.0
+    """Randomised camera, per world and episode (training; with ``randomize``): the camera's
+    position on its mount uniform within ± this per axis, m (0: off; e.g. 0.02 for another robot's
+    mount)."""
+    mount_angle_noise: float = 0.0
+    """… its roll, pitch and yaw uniform within ± this, degrees (0: off; e.g. 3)."""
+    fovy_noise: float = 0.0
+    """… its vertical field of view uniform within ± this fraction of ``sim.camera_fovy`` (0: off;
+    e.g. 0.05 for other intrinsics). Renders with rays computed per world (no precomputed rays)."""
     clutter_fraction: float = 0.6
     """Share of worlds whose frames carry clutter (false segments) for the episode (SPEC §5)."""
     clutter_blobs: int = 3
@@ -979,6 +995,8 @@ def _check_ranges(cfg: Config, source_of) -> None:
          "must be a non-empty list of offsets ≥ 0"),
         ("env.camera.clutter_fraction", 0 <= env.camera.clutter_fraction <= 1, unit),
         ("env.camera.clutter_blobs", env.camera.clutter_blobs >= 0, "must be ≥ 0"),
+        ("env.camera.mount_position_noise", env.camera.mount_position_noise >= 0 and env.camera.mount_angle_noise >= 0
+         and 0 <= env.camera.fovy_noise < 1, "must be ≥ 0, as must mount_angle_noise, and fovy_noise in [0, 1)"),
         ("env.camera.clutter_chance", 0 <= env.camera.clutter_chance <= 1, unit),
         ("env.camera.clutter_half_size", 0 < env.camera.clutter_half_size[0] <= env.camera.clutter_half_size[1],
          "must be a pair 0 < low ≤ high (fractions of the frame)"),

@@ -27,7 +27,7 @@ from pacman_rl.envs import rewards as R
 from pacman_rl.envs.ball_source import BallSource
 from pacman_rl.envs.launcher import Launcher, launch_state
 from pacman_rl.envs.observations import Observations
-from pacman_rl.envs.perception import Perception
+from pacman_rl.envs.perception import Perception, camera_randomized
 from pacman_rl.envs.rewards import fall_state
 from pacman_rl.robot import g1
 from pacman_rl.rotations import (
@@ -81,7 +81,8 @@ class DodgeEnv(VecEnv):
         self.layout = actor_layout(env.history, env.perception, env.camera.frame_offsets)
         self.sim = BatchedSim(build_model(cfg.sim, gimbal=env.perception == "gimbal"), env.num_envs,
                               cfg.device, cfg.sim.substeps, cfg.sim.nconmax, cfg.sim.njmax,
-                              cfg.env.rewards.self_collision_force, motor_model=cfg.sim.motor_model)
+                              cfg.env.rewards.self_collision_force, motor_model=cfg.sim.motor_model,
+                              camera_per_world=camera_randomized(env))
         self.device = self.sim.torch_device
         self.num_envs = env.num_envs
         self.num_actions = g1.NUM_JOINTS
@@ -606,6 +607,7 @@ class DodgeEnv(VecEnv):
         for s in self.episode_sums.values():
             s.masked_fill_(mask, 0.0)
         self.launcher.reset(mask)
+        self.perception.perturb_camera(mask)
         thrown_at = ~self.launcher.standing
         if self.walk_policies:
             u = torch.rand(n, 3, generator=self.gen, device=dev)

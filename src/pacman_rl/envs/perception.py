@@ -32,6 +32,7 @@ from pacman_rl.contract import (
     pool_low_percentile,
 )
 from pacman_rl.robot import g1
+from pacman_rl.rotations import quat_mul
 from pacman_rl.sim.batched import BatchedSim
 from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, ROBOT_COLLISION_GROUP
 
@@ -85,6 +86,22 @@ def randomize_depth(depth: torch.Tensor, far: float, cfg: PerceptionCfg, gen: to
         gone = torch.rand(depth.shape[0], generator=gen, device=depth.device) < cfg.ball_dropout
         out = torch.where(gone.view(-1, 1, 1), torch.full_like(out, far), out)
     return out
+
+
+def camera_randomized(cfg: EnvCfg) -> bool:
+    """The env's camera gets a pose and field of view of its own in each world and episode
+    (``env.camera``'s mount and fovy noise, with its randomisation on, for a camera policy)."""
+    c = cfg.camera
+    return (cfg.perception in ("fixed_camera", "gimbal") and c.randomize
+            and (c.mount_position_noise > 0 or c.mount_angle_noise > 0 or c.fovy_noise > 0))
+
+
+def _axis_quat(angle: torch.Tensor, axis: int) -> torch.Tensor:
+    """(N,) angles, rad → (N, 4) w x y z quaternions of the rotations about x, y or z (``axis``)."""
+    q = torch.zeros(angle.shape[0], 4, device=angle.device, dtype=angle.dtype)
+    q[:, 0] = torch.cos(angle / 2)
+    q[:, 1 + axis] = torch.sin(angle / 2)
+    return q
 
 
 class Clutter:
@@ -202,7 +219,8 @@ class DepthCamera:
             self.rc = mjw.create_render_context(
                 sim.mj_model, nworld=sim.num_worlds, cam_res=(self.width, self.height), render_rgb=False,
                 render_depth=True, render_seg=True, enabled_geom_groups=[BALL_GROUP, ROBOT_COLLISION_GROUP],
-                cam_active=[HEAD_CAMERA], use_textures=False, use_shadows=False)
+                cam_active=[HEAD_CAMERA], use_textures=False, use_shadows=False,
+                use_precomputed_rays=not sim.camera_per_world)  # per-world fields of view: rays per world
             self._offset = int(self.rc.depth_adr.numpy()[0])
             self._masked = wp.zeros((sim.num_worlds, self.width * self.height), dtype=float)
         self.masked = wp.to_torch(self._masked)  # (N, H·W) metres, far where no ball
@@ -248,6 +266,14 @@ class Perception:
             """(N, 9, 16) the latest clean masked depth, metres."""
             self.clutter = Clutter(n, cfg.camera, sim_cfg.camera_fovy, gen, sim.torch_device)
             """The false segments of the training randomisation (``env.camera.clutter_*``)."""
+        self.camera_randomized = camera_randomized(cfg)
+        """Each world's camera pose on its mount and field of view are drawn per episode."""
+        if self.camera_randomized:
+            cam = sim.index.camera
+            self._cam = cam
+            self._cam_pos0 = sim.cam_pos[0, cam].clone()
+            self._cam_quat0 = sim.cam_quat[0, cam].clone()
+            self._cam_fovy0 = float(sim.cam_fovy[0, cam])
         if self.mode == "gimbal":
             if sim.index.gimbal_qpos is None:
                 raise ValueError("perception=gimbal needs the scene built with gimbal=True")
@@ -261,6 +287,25 @@ class Perception:
         if self.mode == "gimbal" and self.aim_mode == "tracker":
             self.tracker = GimbalTracker(n, sim.control_dt, sim_cfg, cfg.tracker, sim.torch_device,
                                          floor_height=cfg.estimator.floor_height)
+
+    def perturb_camera(self, mask: torch.Tensor) -> None:
+        """A new camera in the worlds of ``mask`` (N,) (an episode's start; ``camera_randomized``):
+        its position on the mount within ± ``mount_position_noise`` per axis, its orientation turned
+        about the mount's x, y and z by up to ± ``mount_angle_noise``, its field of view within
+        ± ``fovy_noise`` of the trained one. Write before the kinematics that place the camera."""
+        if not self.camera_randomized:
+            return
+        c, sim, n = self.cfg, self.sim, self.sim.num_worlds
+        u = 2 * torch.rand(n, 7, generator=self.gen, device=sim.torch_device) - 1
+        pos = self._cam_pos0 + c.mount_position_noise * u[:, :3]
+        angle = math.radians(c.mount_angle_noise) * u[:, 3:6]
+        turn = quat_mul(_axis_quat(angle[:, 2], 2), quat_mul(_axis_quat(angle[:, 1], 1), _axis_quat(angle[:, 0], 0)))
+        quat = quat_mul(turn, self._cam_quat0.expand(n, 4))  # turned in the mount's frame
+        fovy = self._cam_fovy0 * (1 + c.fovy_noise * u[:, 6])
+        m = mask.unsqueeze(-1)
+        sim.cam_pos[:, self._cam] = torch.where(m, pos, sim.cam_pos[:, self._cam])
+        sim.cam_quat[:, self._cam] = torch.where(m, quat, sim.cam_quat[:, self._cam])
+        sim.cam_fovy[:, self._cam] = torch.where(mask, fovy, sim.cam_fovy[:, self._cam])
 
     @property
     def dim(self) -> int:

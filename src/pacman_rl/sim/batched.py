@@ -220,7 +220,7 @@ class BatchedSim:
 
     def __init__(self, model: mujoco.MjModel, num_worlds: int, device: str = "auto", substeps: int = 4,
                  nconmax: int = 48, njmax: int = 192, self_force_threshold: float = 10.0, graphs: bool = True,
-                 motor_model: bool = False):
+                 motor_model: bool = False, camera_per_world: bool = False):
         self.mj_model = model
         self.graphs = graphs
         self.motor_model = motor_model
@@ -242,6 +242,8 @@ class BatchedSim:
                      "body_ipos": num_worlds}
             if motor_model:
                 batch["dof_damping"] = num_worlds  # the motor model's friction, rewritten per substep
+            if camera_per_world:  # a randomised camera: each world its own mount pose and field of view
+                batch.update(cam_pos=num_worlds, cam_quat=num_worlds, cam_fovy=num_worlds)
             self.model = mjw.put_model(model, batch_sizes=batch)
             # SPEC §1 fixes 10 solver and 20 line-search iterations: reaching them is not an overflow.
             self.model.opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS | mjw.OverflowType.ITERATIONS)
@@ -293,6 +295,11 @@ class BatchedSim:
         self.body_inertia = t(self.model.body_inertia)  # (N, nbody, 3)
         self.geom_friction = t(self.model.geom_friction)  # (N, ngeom, 3) slide, spin, roll
         """Per-world geom friction (contacts mix it per world); write in place, no recompiling."""
+        self.camera_per_world = camera_per_world
+        self.cam_pos, self.cam_quat, self.cam_fovy = (t(self.model.cam_pos), t(self.model.cam_quat),
+                                                      t(self.model.cam_fovy))
+        """(N or 1, ncam, 3 / 4 / ·) the cameras' position and orientation (w x y z) on their body and
+        vertical field of view, degrees: per world with ``camera_per_world`` (write in place)."""
         self.body_ipos = t(self.model.body_ipos)  # (N, nbody, 3)
         """Per-world body centre of mass in the body frame (kinematics reads it per world)."""
         # (N,) bool contact read-outs of the last step

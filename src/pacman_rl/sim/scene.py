@@ -40,10 +40,21 @@ class AssetError(FileNotFoundError):
     """A missing or unreadable robot asset (one line naming the file)."""
 
 
-def camera_xyaxes(pitch_deg: float) -> tuple[float, ...]:
-    """MJCF ``xyaxes`` of a camera looking along the parent's +x, pitched up by ``pitch_deg``."""
-    s, c = math.sin(math.radians(pitch_deg)), math.cos(math.radians(pitch_deg))
-    return (0.0, -1.0, 0.0, -s, 0.0, c)
+def camera_frame(pitch_deg: float, roll_deg: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
+    """(3, 3) camera → parent rotation (columns: the camera's x right, y up, z back; MuJoCo's) of a
+    camera looking along the parent's +x, pitched up by ``pitch_deg``, then rolled about its
+    viewing axis by ``roll_deg`` and turned about the parent's z by ``yaw_deg``."""
+    p, r, y = (math.radians(a) for a in (pitch_deg, roll_deg, yaw_deg))
+    base = np.array([[0.0, -math.sin(p), -math.cos(p)], [-1.0, 0.0, 0.0], [0.0, math.cos(p), -math.sin(p)]])
+    roll = np.array([[math.cos(r), -math.sin(r), 0.0], [math.sin(r), math.cos(r), 0.0], [0.0, 0.0, 1.0]])
+    yaw = np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0.0, 0.0, 1.0]])
+    return yaw @ base @ roll
+
+
+def camera_xyaxes(pitch_deg: float, roll_deg: float = 0.0, yaw_deg: float = 0.0) -> tuple[float, ...]:
+    """MJCF ``xyaxes`` of ``camera_frame`` (with no roll and yaw: (0, −1, 0, −sin p, 0, cos p))."""
+    frame = camera_frame(pitch_deg, roll_deg, yaw_deg)
+    return tuple(float(v) for v in (*frame[:, 0], *frame[:, 1]))
 
 
 def _load_robot_spec(xml: Path) -> mujoco.MjSpec:
@@ -126,10 +137,10 @@ def build_spec(cfg: SimCfg, gimbal: bool = False, xml: Path = g1.G1_XML) -> mujo
         act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
         act.gainprm[0] = gain
         act.biasprm[:3] = [0.0, -gain, -2 * 1e-3 * 2 * math.pi * 20.0]
-    cam = mount.add_camera(name=HEAD_CAMERA, pos=[0, 0, 0] if gimbal else list(CAMERA_MOUNT_POS),
-                           fovy=cfg.camera_fovy)
+    base = np.zeros(3) if gimbal else np.asarray(CAMERA_MOUNT_POS)
+    cam = mount.add_camera(name=HEAD_CAMERA, pos=list(base + np.asarray(cfg.camera_offset)), fovy=cfg.camera_fovy)
     cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
-    cam.alt.xyaxes = list(camera_xyaxes(cfg.camera_pitch))
+    cam.alt.xyaxes = list(camera_xyaxes(cfg.camera_pitch, cfg.camera_roll, cfg.camera_yaw))
     cam.resolution = [16, 9]
     return spec
 
