@@ -412,7 +412,7 @@ class JointCBF(NamedTuple):
     r_correction: torch.Tensor
     """(N,) correction term −‖v* − v_des‖² / n_j (≤ 0; 0 outside the gate)."""
     r_buffer: torch.Tensor
-    """(N,) buffer term −𝟙[gate] [d_safe − h_min]₊² (≤ 0), m²."""
+    """(N,) buffer term ``−𝟙[gate] [d_safe − h_min]₊²`` (≤ 0), m²."""
     target: torch.Tensor
     """(N, 29) +filter position target q + v* Δt (= q_target exactly where the projection is idle)."""
 
