@@ -248,3 +248,36 @@ def test_camera_perturbations_parse_and_map_onto_the_trained_camera():
     with pytest.raises(SystemExit) as exit_:
         cli.eval_main(["--policy", "statue", "--camera-perturb", "pitch=3", "--throws", "2", "--device", "cpu"])
     assert exit_.value.code == 2
+
+
+def test_the_grid_gives_camera_cells_clean_and_noisy_side_by_side(tmp_path, monkeypatch):
+    """``--camera-noise both``: each camera cell twice (clean, and with the training's depth
+    randomisation in the env), the state cells once; results.md holds the noisy row under the
+    clean one."""
+    from pacman_rl.eval import grid
+    from pacman_rl.eval.trials import Result
+
+    for name, perception in (("link_cbf_state", "state"), ("link_cbf_fixedcam", "fixed_camera")):
+        export = tmp_path / "runs" / name / "export"
+        export.mkdir(parents=True)
+        layout = actor_layout(4, perception)
+        torch.jit.script(_Zero()).save(str(export / "policy.pt"))
+        (export / "policy.json").write_text(json.dumps(policy_metadata(load_config(f"{name}.yaml"), layout,
+                                                                       max(s.stop for s in layout.values()), 0)))
+    seen = []
+
+    def fake_reset(policy, throws, device, num_envs, seed, on_step=None, overrides=()):
+        seen.append((policy.perception, tuple(overrides)))
+        k = len(seen)
+        return Result(policy.spec, "reset", [i < k for i in range(len(throws))], [False] * len(throws),
+                      up=[True, False] * (len(throws) // 2), starts=["reset"] * len(throws))
+
+    monkeypatch.setattr(grid, "run_reset_regime", fake_reset)
+    rows = grid.run_grid(tmp_path / "runs", tmp_path / "out", throws_n=4, seed=0, device="cpu", regimes=("reset",),
+                         camera_noise="both")
+    assert sorted(seen) == [("fixed_camera", ()), ("fixed_camera", ("env.camera.randomize=true",)), ("state", ())]
+    assert {(r["row"], r["camera_noise"]) for r in rows} == {("state", "off"), ("fixed_camera", "off"),
+                                                              ("fixed_camera_noisy", "train")}
+    md = (tmp_path / "out" / "results.md").read_text().splitlines()
+    at = [i for i, line in enumerate(md) if line.startswith("| reset | fixed_camera")]
+    assert len(at) == 2 and md[at[1]].startswith("| reset | fixed_camera (noisy depth) |") and at[1] == at[0] + 1

@@ -250,9 +250,10 @@ def eval_main(argv=None) -> None:
                     help="a camera policy under fixed camera perturbations, one axis at a time, on the reset "
                          "regime's throws: pitch / yaw / roll (degrees), fovy (%%), x / y / z (cm on the mount), e.g. "
                          "pitch=-3,0,3 fovy=-5,0,5; writes camera_sweep.md / .csv / .png to --out")
-    ap.add_argument("--camera-noise", default="off", choices=["off", "train"],
+    ap.add_argument("--camera-noise", default="off", choices=["off", "train", "both"],
                     help="a camera policy's depth: clean (off, the paper's benchmark) or with the training's "
-                         "randomisation (train: dropout, depth noise, edge flicker, wobbling clutter; seeded)")
+                         "randomisation (train: dropout, depth noise, edge flicker, wobbling clutter; seeded); "
+                         "--grid: both evaluates every camera cell clean and noisy, side by side")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
 
     def run(args) -> None:
@@ -282,6 +283,7 @@ def eval_main(argv=None) -> None:
         if args.grid is not None:
             regimes = ("reset", "deployment") if args.regime in (None, "both") else (args.regime,)
             run_grid(args.grid, args.out or "eval_grid", args.throws, args.seed, args.device, args.num_envs,
+                     camera_noise=args.camera_noise,
                      regimes=regimes, rounds=args.rounds or 12, jobs=args.jobs, ball_source=args.ball_source or "truth",
                      handover=args.handover, walk_policy=args.walk_policy)
             print(f"wrote {args.out or 'eval_grid'}/results.csv, results.md, success_vs_observability.png")
@@ -289,6 +291,8 @@ def eval_main(argv=None) -> None:
 
         if args.regime == "both":
             raise ValueError("--regime both needs --grid; evaluate one policy with --regime reset or deployment")
+        if args.camera_noise == "both":
+            raise ValueError("--camera-noise both is for --grid; evaluate one policy with off or train")
         policy = args.policy
         if policy is None and not (args.regime == "walking" and args.walk_policy):
             print("no --policy: evaluating the statue floor (the frozen default pose); pass --policy "

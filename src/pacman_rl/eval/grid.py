@@ -34,11 +34,16 @@ PAPER_COLUMN = {"none": 0, "link_cbf": 1, "joint_cbf": 2, "joint_cbf_filter": 3,
 """Column → the paper's value it is compared with (both +filter columns with the paper's +filter)."""
 PERCEPTIONS = ("state", "fixed_camera", "gimbal")
 ROWS = {"state": "state", "state_estimated": "state", "fixed_camera": "fixed_camera", "gimbal": "gimbal",
-        "gimbal_tracker": "gimbal"}
+        "gimbal_tracker": "gimbal", "fixed_camera_noisy": "fixed_camera", "gimbal_noisy": "gimbal",
+        "gimbal_tracker_noisy": "gimbal"}
 """The grid's rows → their perception: the paper's three, and the cells that need nothing the robot
 lacks: a state cell trained on the estimate (``env.ball_source=estimator``) and a gimbal cell aimed
 by the tracker (``env.gimbal_aim=tracker``), each compared with the paper's row of its perception."""
-ROW_LABELS = {"state_estimated": "state (estimated)", "gimbal_tracker": "gimbal (tracker)"}
+ROW_LABELS = {"state_estimated": "state (estimated)", "gimbal_tracker": "gimbal (tracker)",
+              "fixed_camera_noisy": "fixed_camera (noisy depth)", "gimbal_noisy": "gimbal (noisy depth)",
+              "gimbal_tracker_noisy": "gimbal (tracker, noisy depth)"}
+"""Rows beside the paper's: ``_noisy`` the camera cells evaluated with the training's depth
+randomisation on (``--camera-noise train``; the paper's benchmark is clean)."""
 
 
 def cell_row(perception: str, ball_source: str = "truth", gimbal_aim: str = "oracle") -> str:
@@ -84,7 +89,7 @@ def find_walk_policy(runs_dir: str | Path) -> Path | None:
 def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: int = 0, device: str = "auto",
              num_envs: int | None = None, regimes=("reset", "deployment"), rounds: int = 12,
              jobs: int = 1, ball_source: str = "truth", handover: str = "throw",
-             walk_policy: str | Path | None = None) -> list[dict]:
+             walk_policy: str | Path | None = None, camera_noise: str = "off") -> list[dict]:
     """Every cell (and +filter from each joint_cbf cell) in each regime → results.csv, results.md, plot.
 
     The deployment regime needs a walk policy (configs/walk.yaml): ``walk_policy`` (an export), else
@@ -118,11 +123,16 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
             variants.append(("joint_cbf_filter", True, own))
             if own != "estimator":  # the +filter as the robot would run it: on the estimate
                 variants.append(("joint_cbf_filter", True, "estimator"))
+        noises = ["off"] if perception == "state" else {"off": ["off"], "train": ["train"],
+                                                        "both": ["off", "train"]}[camera_noise]
         for column, use_filter, source in variants:
             for regime in regimes:
-                entries.append(dict(regime=regime, perception=perception, row=row, barrier=column, policy=str(path),
-                                    use_filter=use_filter, ball_source=source,
-                                    gimbal_aim="tracker" if row == "gimbal_tracker" else "oracle"))
+                for noise in noises:
+                    entries.append(dict(regime=regime, perception=perception,
+                                        row=row + ("_noisy" if noise == "train" else ""), barrier=column,
+                                        policy=str(path), use_filter=use_filter, ball_source=source,
+                                        gimbal_aim="tracker" if row == "gimbal_tracker" else "oracle",
+                                        camera_noise=noise))
     for i, entry in enumerate(entries):
         entry["label"] = f"grid entry {i + 1}/{len(entries)}"
     run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
@@ -160,15 +170,16 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
     """One row of the grid: one policy (+filter or not) in one regime, on the sweep's throw set."""
     print(f"{entry.get('label', 'grid entry')}: {entry['regime']} {entry.get('row', entry['perception'])} "
           f"{grid_column(entry['barrier'], entry.get('ball_source', 'truth'))} ...", flush=True)
+    from pacman_rl.eval.benchmark import camera_overrides, walk_adapter
+
     policy = PolicyAdapter(entry["policy"], entry["perception"], entry["use_filter"], entry.get("ball_source", "truth"),
                            entry.get("gimbal_aim", "oracle"))
+    overrides = camera_overrides(entry.get("camera_noise", "off"))
     if entry["regime"] == "deployment":
-        from pacman_rl.eval.benchmark import walk_adapter
-
         res = run_deployment_regime(policy, walk_adapter(walk_path), deployment_worlds(len(throws), rounds),
-                                    rounds, device, seed, handover=handover)
+                                    rounds, device, seed, handover=handover, overrides=overrides)
     else:
-        res = run_reset_regime(policy, throws, device, num_envs, seed)
+        res = run_reset_regime(policy, throws, device, num_envs, seed, overrides=overrides)
     lo, hi = wilson_interval(res.successes, res.n)
     row = entry.get("row", entry["perception"])
     print(f"{entry['regime']:10s} {row:15s} {grid_column(entry['barrier'], policy.ball_source):25s} "
@@ -180,7 +191,7 @@ def _grid_entry(entry: dict, throws: Throws, seed: int, device: str, num_envs: i
                 falls=sum(res.falls),
                 success_pct=100 * res.successes / res.n, ci_low=100 * lo, ci_high=100 * hi,
                 fall_pct=100 * sum(res.falls) / res.n, recovery_falls=res.extra.get("recovery_falls", 0),
-                handover=res.extra.get("handover", ""),
+                handover=res.extra.get("handover", ""), camera_noise=entry.get("camera_noise", "off"),
                 walk_policy=walk_path if entry["regime"] == "deployment" else "",
                 **{f"{part.lower().replace(' ', '_')}_{what}": split.get(part, (0, 0))[i] for part in SPLIT_COLUMNS
                    for i, what in enumerate(("successes", "throws"))})
@@ -245,7 +256,10 @@ def results_markdown(rows: list[dict], throws_n: int, seed: int) -> str:
     if extra:
         lines += ["", "state (estimated): a state cell trained on the estimate (env.ball_source=estimator), run on "
                   "it; gimbal (tracker): a gimbal cell whose gimbal the tracker aims from its own camera's estimate "
-                  "(env.gimbal_aim=tracker); each is compared with the paper's row of its perception."]
+                  "(env.gimbal_aim=tracker); noisy depth: a camera cell evaluated with the training's depth "
+                  "randomisation on (--camera-noise train: dropout, depth noise, edge flicker, the wobbling clutter; "
+                  "seeded), the paper's benchmark being clean; each is compared with the paper's row of its "
+                  "perception."]
     falls = [r for r in rows if r["falls"]]
     name = lambda r: f"{_row_label(r.get('row', r['perception']))}/{r['barrier']}"  # noqa: E731
     lines += ["", f"Falls: {sum(r['falls'] for r in rows)} over all cells"
