@@ -266,6 +266,23 @@ def test_play_needs_a_positive_duration(exported, capsys):
                         "(pacman-play --help lists the flags)")
 
 
+def test_play_refuses_a_walk_policy_as_policy_and_a_dodge_policy_as_walk_policy(capsys):
+    """The published walk export as --policy, a dodge export as --walk-policy: one line naming the
+    flag and the cause, in the same words as pacman-eval's (``contract.check_export_role``), before
+    any robot or camera starts."""
+    from pacman_rl.cli import play_main
+
+    walk = PROJECT_ROOT / "results" / "walk_cpu" / "export"
+    dodge = PROJECT_ROOT / "policies" / "link_cbf_state" / "export"
+    line = _cli_error(capsys, play_main, "--policy", str(walk), "--seconds", "1", "--no-realtime")
+    assert line == (f"error: --policy {walk} is a walk policy (perception none, no ball in its inputs): pass it as "
+                    "--walk-policy, with a dodge policy as --policy"), line
+    line = _cli_error(capsys, play_main, "--policy", str(dodge), "--walk-policy", str(dodge), "--seconds", "1",
+                      "--no-realtime")
+    assert line == (f"error: --walk-policy {dodge} is a state dodge policy, not a walk policy (an export of "
+                    "configs/walk.yaml, perception none): pass it as --policy"), line
+
+
 def test_a_bad_override_names_the_override_not_the_file(tmp_path, capsys):
     from pacman_rl.cli import train_main
 

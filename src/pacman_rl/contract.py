@@ -263,6 +263,24 @@ def export_policy(actor, out_dir: Path, metadata: dict) -> torch.jit.ScriptModul
     return module
 
 
+WALK_PERCEPTION = "none"
+"""The perception of a walk policy (``configs/walk.yaml``): proprioception only, no ball."""
+
+
+def check_export_role(meta: dict, spec, flag: str, alone: str = "") -> None:
+    """One-line ``ValueError`` for an export given to the wrong flag: a walk policy (``policy.json``
+    ``meta``, perception none) as ``--policy``, or a dodge policy as ``--walk-policy`` (``flag``);
+    ``spec``: the path as the user gave it; ``alone``: how the command runs a walk policy alone
+    (pacman-eval's walking regime), added to the ``--policy`` line."""
+    seen = meta.get("perception")
+    if flag == "--walk-policy" and seen not in (None, WALK_PERCEPTION):
+        raise ValueError(f"--walk-policy {spec} is a {seen} dodge policy, not a walk policy (an export of "
+                         "configs/walk.yaml, perception none): pass it as --policy")
+    if flag != "--walk-policy" and seen == WALK_PERCEPTION:
+        raise ValueError(f"{flag} {spec} is a walk policy (perception none, no ball in its inputs): pass it as "
+                         f"--walk-policy, with a dodge policy as {flag}{alone}")
+
+
 def trained_with(meta: dict, key: str, default: str) -> str:
     """What the policy of ``policy.json`` ``meta`` was trained with: its ``key`` (``ball_source``,
     ``gimbal_aim``), else its saved config's ``env.<key>`` (exports from before the key), else
