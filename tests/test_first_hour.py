@@ -116,7 +116,7 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
             break
     rest, _ = proc.communicate(timeout=300)
     out = "".join(seen) + rest
-    assert proc.returncode == 0, out[-2000:]
+    assert proc.returncode == 130, out[-2000:]  # saved, but stopped by a Ctrl-C: a script's `&&` stops too
     assert "stopping after this iteration" in out, out[-2000:]
     match = re.search(r"stopped after iteration (\d+); resume with: (.*)", out)
     assert match and "Traceback" not in out, out[-2000:]
@@ -482,7 +482,9 @@ def test_ctrl_c_in_eval_and_play_is_one_line(exported, tmp_path, capsys, monkeyp
         return step(self)
 
     monkeypatch.setattr(DeployLoop, "step", step_then_interrupt)
-    play_main(["--policy", str(exported / "state" / "export"), "--seconds", "5", "--no-realtime"])
+    with pytest.raises(SystemExit) as exit_:
+        play_main(["--policy", str(exported / "state" / "export"), "--seconds", "5", "--no-realtime"])
+    assert exit_.value.code == 130  # ramped down and summed up, but stopped by a Ctrl-C
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1].startswith("interrupted (Ctrl-C): 4 steps, latency mean"), out
 

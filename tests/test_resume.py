@@ -50,7 +50,9 @@ def _stop_and_paste(monkeypatch, capsys, argv: list[str], iterations: int) -> tu
     """Start ``pacman-train argv``, Ctrl-C it in its first iteration, then run the command it
     printed, as printed: both outputs."""
     _interrupt_at(monkeypatch, 1)
-    train_main(argv)
+    with pytest.raises(SystemExit) as exit_:
+        train_main(argv)
+    assert exit_.value.code == 130  # saved, but stopped by a Ctrl-C
     first = capsys.readouterr().out
     match = re.search(r"stopped after iteration 1; resume with: (.*)", first)
     assert match, first

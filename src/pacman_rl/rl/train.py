@@ -7,7 +7,8 @@ config changes against the run, the settings it takes on a CPU where the user ch
 worlds, ``learners.CPU_SIZES``) and says so, the early one-line checks (teacher, a checkpoint of
 another cell or learner, nothing left to train), the run directory (refused when it holds
 another run; removed again when a run is abandoned before its first checkpoint), the header
-lines, the stop requests (SIGINT / SIGTERM) and the command that resumes a stopped run, and the
+lines, the stop requests (SIGINT / SIGTERM: the run saves, prints the command that resumes it
+and ends with exit code 128 + the signal's number, 130 for a Ctrl-C), and the
 multi-process set-up under ``torchrun`` (one process per GPU over NCCL, or gloo on the CPU; each
 process owns its own worlds and seed, rank 0 alone writes and prints). The loop is
 ``rl/runner.py``'s, the learners' configurations ``rl/learners.py``'s, the checkpoint files
@@ -20,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import signal
 import time
 from pathlib import Path
 
@@ -145,8 +147,6 @@ class StopRequest:
         self._previous = {}
 
     def __enter__(self):
-        import signal
-
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, self._handle)
         return self
@@ -163,8 +163,6 @@ class StopRequest:
         _say(f"stopping after this iteration{when} (Ctrl-C again abandons it)")
 
     def __exit__(self, *exc) -> None:
-        import signal
-
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
@@ -317,8 +315,9 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
     if device.startswith("cuda"):
         _say(f"peak GPU memory of the torch allocator: {torch.cuda.max_memory_allocated() / 2**30:.1f} GiB "
              "(warp's own buffers not counted)")
-    if stop.signal is not None:
+    if stop.signal is not None:  # saved and stopped, but stopped: not the exit code of a finished run
         _say(f"stopped after iteration {runner.iterations_done}; resume with: {resume_command(out / 'latest.pt')}")
+        raise SystemExit(128 + stop.signal)
     return out
 
 
