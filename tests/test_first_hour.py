@@ -52,13 +52,17 @@ def test_progress_lines_inside_long_phases(tmp_path, capsys, monkeypatch):
     from pacman_rl.eval.trials import Progress
     from pacman_rl.rl import train as T
 
-    phases = []
-    monkeypatch.setattr(T._Progress, "set", lambda self, phase, note="": phases.append(phase))
+    phases, notes = [], {}
+    monkeypatch.setattr(T._Progress, "set", lambda self, phase, note="": phases.append(phase) or notes.update(
+        {phase: note} if note else {}))
     train("none_state.yaml", [*TINY, "env.num_envs=4", "train.ppo.num_steps_per_env=4", "train.max_iterations=2"],
           run_dir=str(tmp_path / "r"))
     assert phases == ["building the environment", None,
                       *(f"iteration 1/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 1/2: learning", None,
                       *(f"iteration 2/2: collecting, step {k}/4" for k in range(1, 5)), "iteration 2/2: learning", None]
+    # the first-build note goes where Warp compiles: building, and the first env step's kernels in the first
+    # collection step (unless the build's lines showed it already)
+    assert notes == {"building the environment": T.BUILD_NOTE, "iteration 1/2: collecting, step 1/4": T.BUILD_NOTE}
     monkeypatch.undo()
     clock = [100.0]
     progress = T._Progress(10.0, clock=lambda: clock[0])
@@ -79,6 +83,9 @@ def test_progress_lines_inside_long_phases(tmp_path, capsys, monkeypatch):
     assert progress.poll() == "  building the environment, 11 s so far (a first run compiles Warp's kernels)"
     clock[0] += 10.0
     assert progress.poll() == "  building the environment, 21 s so far"  # the note once
+    assert progress.unshown("a first run compiles Warp's kernels") == ""  # shown: the next phase goes without
+    progress.set("iteration 1/9: collecting, step 1/24")
+    assert progress.unshown("a first run compiles Warp's kernels") == "a first run compiles Warp's kernels"
     capsys.readouterr()
     monkeypatch.setattr(Progress, "every_s", 0.0)
     evaluate("statue", throws_n=4, device="cpu")
@@ -381,7 +388,10 @@ def test_sac_on_a_cpu_is_cpu_sized_and_says_its_phases(tmp_path, capsys, monkeyp
             "GPU-sized defaults (set them to choose)") in out, out
     assert ("SAC warm-up: random actions and no updates until the replay holds 32 transitions (iteration 1); the "
             "ETA counts the learning iterations once one has run") in out, out
-    assert "SAC warm-up done: updates began in iteration 2 (4 gradient steps of 512 transitions per iteration)" in out
+    done = "SAC warm-up done: updates began in iteration 2 (4 gradient steps of 512 transitions per iteration)"
+    assert done in out
+    second = next(k for k, line in enumerate(out) if line.startswith("iteration 2/3"))
+    assert out[second - 1] == done, out  # said in order: just before its iteration's line
     lines = [line for line in out if line.startswith("iteration ")]
     assert lines[0].startswith("iteration 1/3  SAC warm-up  ") and "ETA – (the next iteration learns)" in lines[0]
     assert re.search(r"ETA \d+:\d\d( \(max_iterations\))?$", lines[1]) and "warm-up" not in lines[1], lines

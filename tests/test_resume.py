@@ -21,7 +21,7 @@ from pacman_rl import PROJECT_ROOT
 from pacman_rl.cli import train_main
 from pacman_rl.config import load_config
 from pacman_rl.envs.dodge import DodgeEnv
-from pacman_rl.rl.checkpoint import model_files, prune_checkpoints
+from pacman_rl.rl.checkpoint import model_files, prune_checkpoints, read_checkpoint
 from pacman_rl.rl.train import train
 
 SMALL = ["train.actor_hidden_dims=[16]", "train.critic_hidden_dims=[16]", "train.amp.hidden_dims=[16]"]
@@ -138,6 +138,50 @@ def test_a_run_abandoned_before_its_first_checkpoint_leaves_nothing(tmp_path, mo
     assert "--resume" not in str(err.value)
     train("link_cbf_state.yaml", [*PPO, "train.max_iterations=1"], run_dir=str(run), force=True)
     assert (run / "latest.pt").is_file()
+
+
+def test_a_second_ctrl_c_saves_the_last_finished_iteration(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in iteration 3 of a run that saves every 1000, and again once its update has changed
+    the weights: iteration 3 is abandoned, but the two finished ones are not lost: ``model_2.pt``,
+    ``latest.pt``, ``resume.pt`` and the export of iteration 2 (not of the abandoned update) are
+    written (through temporary names), exit code 130, and the printed command resumes from
+    iteration 2."""
+    from pacman_rl.rl.runner import PacmanRunner
+
+    run = tmp_path / "run"
+    argv = ["--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", *PPO, "train.max_iterations=5",
+            "train.save_interval=1000"]
+    _interrupt_at(monkeypatch, 5)  # 2 steps per iteration: the first step of iteration 3
+    log = PacmanRunner._log
+
+    def interrupt_after_the_update(self, *args, **kwargs):
+        if self.under_way == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        return log(self, *args, **kwargs)
+
+    monkeypatch.setattr(PacmanRunner, "_log", interrupt_after_the_update)
+    with pytest.raises(SystemExit) as exit_:
+        train_main(argv)
+    assert exit_.value.code == 130
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-3].startswith("stopping after this iteration") and lines[-2].startswith("saved model_2.pt"), lines
+    assert lines[-1] == (f"abandoned iteration 3 (not saved); latest.pt holds iteration 2; resume with: "
+                         f"pacman-train --resume {run / 'latest.pt'}"), lines
+    assert sorted(p.name for p in run.glob("*.pt")) == ["latest.pt", "model_2.pt", "resume.pt"]
+    assert not list(run.rglob("*.tmp"))
+    saved = torch.load(run / "latest.pt", weights_only=False)
+    assert saved["iter"] == 1 and saved["counters"]["env_steps"] == 2 * 8 * 2
+    assert '"iterations": 2' in (run / "export" / "policy.json").read_text()
+    export = torch.jit.load(str(run / "export" / "policy.pt")).state_dict()  # the export is of iteration 2 too
+    for name, value in export.items():
+        assert torch.equal(value, saved["actor_state_dict"][name]), name
+    assert read_checkpoint(run / "resume.pt")["iter"] == 1  # resume.pt belongs with that export
+    rows = list(csv.DictReader(open(run / "curve.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    monkeypatch.undo()
+    train_main(["--resume", str(run / "latest.pt"), "--set", "train.max_iterations=3"])
+    assert "resumed" in capsys.readouterr().out and torch.load(run / "latest.pt", weights_only=False)["iter"] == 2
 
 
 def test_a_run_keeps_the_newest_checkpoints(tmp_path, capsys):

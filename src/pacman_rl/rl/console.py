@@ -192,6 +192,49 @@ class IterationClock:
         return total
 
 
+def iteration_line(row: dict, iteration_s: float, steps: int, target: int, clock: IterationClock, warm_left: int,
+                   deadline: float | None, phase: str = "learning", stats: dict | None = None,
+                   width: int | None = None) -> str:
+    """One line within the terminal's width: iteration n/total, env steps/s (``steps`` env steps
+    in ``iteration_s``), collection and learning seconds, mean return, the dodge rates over the
+    throws the iteration resolved, the style share (DAgger: the imitation loss and the teacher's
+    share), and the ETA (``clock``'s recent iterations, phase by phase, ``warm_left`` of them
+    warm-up) to ``max_minutes`` (``deadline``, monotonic seconds) or ``max_iterations``
+    (``target``), whichever comes first. The least important parts go first where the width is
+    short."""
+    stats = stats or {}
+    n = row["iteration"]
+    left_it = clock.eta({"warm-up": warm_left, "learning": target - n - warm_left})
+    until = "max_iterations"
+    if deadline is not None and (left_it is None or deadline - time.monotonic() < left_it):
+        left_it, until = deadline - time.monotonic(), "max_minutes"
+    # each part: its forms, fullest first, with the priority of giving one up (a single form stays)
+    parts = [[(0, f"iteration {n}/{target}")], [(0, "SAC warm-up" if phase == "warm-up" else "")],
+             [(0, f"{steps / max(iteration_s, 1e-9):,.0f} steps/s")],
+             [(1, f"collect {row['collect_seconds']:.2f} s  learn {row['learn_seconds']:.2f} s"), (0, "")],
+             [(4, "return –" if math.isnan(row["mean_reward"]) else f"return {row['mean_reward']:.2f}"), (0, "")]]
+    throws = int(row["throws_resolved"])
+    if throws:
+        rates = (f"success {pct(row['success_rate'])} hit {pct(row['throw_hit_rate'])} "
+                 f"fall {pct(row['throw_fall_rate'])}")
+        parts.append([(3.5, f"{rates} of {throws} throws"), (6, rates), (0, "")])
+    if not math.isnan(row["style_share"]):
+        parts.append([(2, f"style {row['style_share']:.2f}"), (0, "")])
+    if row.get("behavior_loss", "") != "":
+        parts.append([(5, f"imitation loss {row['behavior_loss']:.4f}"), (0, "")])
+    if "Distillation/teacher_mix" in stats:
+        parts.append([(3, f"teacher {100 * stats['Distillation/teacher_mix']:.0f}%"), (0, "")])
+    if left_it is None:
+        ends = (f"warm-up ends in {duration(clock.eta({'warm-up': warm_left}) or 0)}" if warm_left
+                else "the next iteration learns")
+        parts.append([(7, f"ETA – ({ends})"), (0, "ETA –")])
+    elif until == "max_minutes":
+        parts.append([(0, f"ETA {duration(left_it)} (max_minutes)")])
+    else:
+        parts.append([(1.5, f"ETA {duration(left_it)} (max_iterations)"), (0, f"ETA {duration(left_it)}")])
+    return fit_line(parts, terminal_width() if width is None else width)
+
+
 # ---------------------------------------------------------------------------- progress lines
 
 
@@ -213,6 +256,10 @@ class Progress:
 
     def set(self, phase: str | None, note: str = "") -> None:
         self.phase, self.since, self.note, self.noted = phase, self.clock(), note, False
+
+    def unshown(self, note: str) -> str:
+        """``note``, unless a line of the current phase has shown it already ("" then)."""
+        return "" if self.noted and self.note == note else note
 
     def elapsed(self) -> float:
         return self.clock() - self.since

@@ -3,11 +3,12 @@
 Owns the loop on rsl-rl-lib 6.1's ``OnPolicyRunner`` (collection, update, logging), the learner's
 phases as the user sees them (SAC's warm-up, announced when it starts and when it ends, and the
 refill of the replay after a resume), a wall-clock budget, stop requests, checkpoints every
-``save_interval`` iterations and at the end (``rl/checkpoint.py`` writes them, a policy export
-beside each), resuming from one (counters, learning rate and optimisers where saved, weights of
-other shapes refused in one line), step and time counters that survive a resume, the physics
-overflow notes, and gloo on the CPU under ``torchrun`` (rank 0 alone writes and prints). What
-the console shows is ``rl/console.py``'s; the learners' configurations are ``rl/learners.py``'s.
+``save_interval`` iterations, at the end and of the last finished iteration when a second Ctrl-C
+abandons one (``rl/checkpoint.py`` writes them, a policy export beside each), resuming (counters,
+learning rate and optimisers where saved, weights of other shapes refused in one line), step and
+time counters that survive a resume, the physics overflow notes, and gloo on the CPU under
+``torchrun`` (rank 0 alone writes and prints). The console is ``rl/console.py``'s; the learners'
+configurations are ``rl/learners.py``'s.
 
 Iterations are counted one way everywhere a user sees them: "iteration n" is the n-th completed
 iteration (1-based), ``model_<n>.pt`` is saved after it, ``curve.csv`` and ``policy.json`` carry n.
@@ -15,6 +16,7 @@ iteration (1-based), ``model_<n>.pt`` is saved after it, ``curve.csv`` and ``pol
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import statistics
@@ -34,12 +36,9 @@ from pacman_rl.rl.console import (
     IterationClock,
     Progress,
     append_curve_row,
-    duration,
-    fit_line,
+    iteration_line,
     learning_curve_values,
-    pct,
     quiet_stdout,
-    terminal_width,
 )
 
 
@@ -71,6 +70,9 @@ class PacmanRunner(OnPolicyRunner):
         self.iteration_started: float | None = None
         self.saved_once = False
         self.saved_at: int | None = None
+        self.finished: dict | None = None  # a copy of the last finished iteration's state no checkpoint holds
+        self.under_way: int | None = None  # the iteration being run (1-based; None between iterations)
+        self.compile_note = ""  # the first collection step's progress note (``train.BUILD_NOTE``)
         self.warmed_up = False
         """A warm-up iteration ran and the first update since has not been announced yet."""
         self.warned_overflow: set[str] = set()
@@ -160,12 +162,13 @@ class PacmanRunner(OnPolicyRunner):
         try:
             with Progress(self.progress_every_s if self.rank == 0 else math.inf) as progress:
                 for it in range(self.iterations_done, self.target):
-                    start, self.iteration_started = time.time(), time.monotonic()
+                    start, self.iteration_started, self.under_way = time.time(), time.monotonic(), it + 1
                     warming = self.warmup_left() > 0
                     with torch.inference_mode():
                         nonfinite: dict[str, torch.Tensor] = {}
                         for k in range(steps):
-                            progress.set(f"iteration {it + 1}/{self.target}: collecting, step {k + 1}/{steps}")
+                            progress.set(f"iteration {it + 1}/{self.target}: collecting, step {k + 1}/{steps}",
+                                         "" if k else self.compile_note)
                             actions = self.alg.act(obs)
                             obs, rewards, dones, extras = self.env.step(actions.to(self.env.device))
                             for source, flag in find_nonfinite(obs, rewards, dones, extras).items():
@@ -174,6 +177,7 @@ class PacmanRunner(OnPolicyRunner):
                             self.logger.process_env_step(dones, extras, self.alg.process_env_step(obs, rewards, dones,
                                                                                                   extras))
                         raise_if_nonfinite(nonfinite)
+                        self.compile_note = ""
                         collect_time = time.time() - start
                         start = time.time()
                         self.alg.compute_returns(obs)
@@ -184,17 +188,19 @@ class PacmanRunner(OnPolicyRunner):
                     self.current_learning_iteration = it
                     phase = "warm-up" if warming else "learning"
                     self.clock.add(phase, collect_time + learn_time)
-                    self._log(collect_time, learn_time, loss_dict, stats_dict, phase)
                     self.warmed_up |= warming
-                    if self.warmed_up and not warming and loss_dict:
+                    if self.warmed_up and not warming and loss_dict:  # before the line of its iteration
                         self.warmed_up = False
                         self.say(f"SAC warm-up done: updates began in iteration {self.iterations_done} "
                                  f"({self.alg.num_updates} gradient steps of {self.alg.batch_size:,} transitions "
                                  "per iteration)")
+                    self._log(collect_time, learn_time, loss_dict, stats_dict, phase)
                     self._note_overflow()
                     if self.logger.writer is not None and self.iterations_done % self.cfg["save_interval"] == 0:
                         self.checkpoint()
-                    self.iteration_started = None
+                    elif self.logger.writer is not None:  # cloned: the next iteration changes it in place
+                        self.finished = copy.deepcopy(self._state())
+                    self.iteration_started = self.under_way = None
                     self._check_stop()
             if self.logger.writer is not None:
                 self.checkpoint()
@@ -204,6 +210,10 @@ class PacmanRunner(OnPolicyRunner):
             if not stop.args:
                 self.say(f"train.max_minutes={self.pacman_cfg.train.max_minutes:g} reached after iteration "
                          f"{self.iterations_done}")
+        except KeyboardInterrupt:  # a second Ctrl-C abandons the iteration under way: the last finished one stays
+            if self.finished is not None and self.logger.writer is not None:
+                self.checkpoint(self.finished)
+            raise
         finally:
             if getattr(self.alg, "release_cuda_graphs", None) is not None and self.is_distributed:
                 self.alg.release_cuda_graphs()
@@ -258,59 +268,29 @@ class PacmanRunner(OnPolicyRunner):
 
     def console_line(self, row: dict, iteration_s: float, phase: str = "learning", stats: dict | None = None,
                      width: int | None = None) -> str:
-        """One line within the terminal's width: iteration n/total, env steps/s, collection and
-        learning seconds, mean return, the dodge rates over the throws the iteration resolved, the
-        style share (DAgger: the imitation loss and the teacher's share), and the ETA (recent
-        iterations, phase by phase) to ``max_minutes`` or ``max_iterations``, whichever comes
-        first. The least important parts go first where the width is short."""
-        stats = stats or {}
-        n, steps = row["iteration"], self.cfg["num_steps_per_env"] * self.env.num_envs * self.gpu_world_size
-        warm_left = self.warmup_left()
-        left_it = self.clock.eta({"warm-up": warm_left, "learning": self.target - n - warm_left})
-        until = "max_iterations"
-        if self.deadline is not None and (left_it is None or self.deadline - time.monotonic() < left_it):
-            left_it, until = self.deadline - time.monotonic(), "max_minutes"
-        # each part: its forms, fullest first, with the priority of giving one up (a single form stays)
-        parts = [[(0, f"iteration {n}/{self.target}")], [(0, "SAC warm-up" if phase == "warm-up" else "")],
-                 [(0, f"{steps / max(iteration_s, 1e-9):,.0f} steps/s")],
-                 [(1, f"collect {row['collect_seconds']:.2f} s  learn {row['learn_seconds']:.2f} s"), (0, "")],
-                 [(4, "return –" if math.isnan(row["mean_reward"]) else f"return {row['mean_reward']:.2f}"), (0, "")]]
-        throws = int(row["throws_resolved"])
-        if throws:
-            rates = (f"success {pct(row['success_rate'])} hit {pct(row['throw_hit_rate'])} "
-                     f"fall {pct(row['throw_fall_rate'])}")
-            parts.append([(3.5, f"{rates} of {throws} throws"), (6, rates), (0, "")])
-        if not math.isnan(row["style_share"]):
-            parts.append([(2, f"style {row['style_share']:.2f}"), (0, "")])
-        if row.get("behavior_loss", "") != "":
-            parts.append([(5, f"imitation loss {row['behavior_loss']:.4f}"), (0, "")])
-        if "Distillation/teacher_mix" in stats:
-            parts.append([(3, f"teacher {100 * stats['Distillation/teacher_mix']:.0f}%"), (0, "")])
-        if left_it is None:
-            ends = (f"warm-up ends in {duration(self.clock.eta({'warm-up': warm_left}) or 0)}" if warm_left
-                    else "the next iteration learns")
-            parts.append([(7, f"ETA – ({ends})"), (0, "ETA –")])
-        elif until == "max_minutes":
-            parts.append([(0, f"ETA {duration(left_it)} (max_minutes)")])
-        else:
-            parts.append([(1.5, f"ETA {duration(left_it)} (max_iterations)"), (0, f"ETA {duration(left_it)}")])
-        return fit_line(parts, terminal_width() if width is None else width)
+        """The console line of the iteration of ``row`` (``console.iteration_line``)."""
+        steps = self.cfg["num_steps_per_env"] * self.env.num_envs * self.gpu_world_size
+        return iteration_line(row, iteration_s, steps, self.target, self.clock, self.warmup_left(), self.deadline,
+                              phase, stats, width)
 
     # ------------------------------------------------------------------ checkpoints
 
-    def checkpoint(self) -> Path:
-        """``model_<n>.pt`` (the full checkpoint after n iterations), ``latest.pt``, ``resume.pt``
-        and the exports; then only the newest ``train.keep_checkpoints`` stay. A stop request's
-        second signal waits until they are written."""
-        path = Path(self.logger.log_dir) / f"model_{self.iterations_done}.pt"
-        if self.saved_at == self.iterations_done:  # the last iteration's save (every save_interval) stands
+    def checkpoint(self, state: dict | None = None) -> Path:
+        """``model_<n>.pt`` (the full checkpoint after n iterations; of ``state``, an earlier one's,
+        where given), ``latest.pt``, ``resume.pt`` and the exports; then only the newest
+        ``train.keep_checkpoints`` stay. A stop request's second signal waits until they are written."""
+        done = self.iterations_done if state is None else state["iter"] + 1
+        path = Path(self.logger.log_dir) / f"model_{done}.pt"
+        if self.saved_at == done:  # the last iteration's save (every save_interval) stands
             return path
-        self.saved_at = self.iterations_done
+        self.saved_at = done
         stop = self.stop_request
         if stop is not None:
             stop.saving = True
         try:
-            self.save(str(path))
+            if state is not None:  # the run ends here: its policy takes that iteration's weights back (the export)
+                self.alg.get_policy().load_state_dict(next(state[k] for k in ckpt.ACTING_NETWORKS if k in state))
+            self._write(state or self._state(), path)
             ckpt.prune_checkpoints(path.parent, self.pacman_cfg.train.keep_checkpoints, path)
         finally:
             if stop is not None:
@@ -326,6 +306,10 @@ class PacmanRunner(OnPolicyRunner):
         return path
 
     def save(self, path: str, infos: dict | None = None) -> None:
+        self._write(self._state(infos), Path(path))
+
+    def _state(self, infos: dict | None = None) -> dict:
+        """What a checkpoint holds now (the learner's own tensors, not copies)."""
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
         saved["infos"] = infos
@@ -333,8 +317,11 @@ class PacmanRunner(OnPolicyRunner):
         saved["counters"] = {"env_steps": self.logger.tot_timesteps, "train_seconds": self.logger.tot_time,
                              "wall_seconds": self.wall_seconds}
         saved["learning_rate"] = float(self.alg.learning_rate)
-        path = Path(path)
-        meta = policy_metadata(self.pacman_cfg, self.env.layout, self.env.num_actor_obs, self.iterations_done)
+        return saved
+
+    def _write(self, saved: dict, path: Path) -> None:
+        """The checkpoint files of ``saved`` at ``path`` and the exports of the learner's policy."""
+        meta = policy_metadata(self.pacman_cfg, self.env.layout, self.env.num_actor_obs, saved["iter"] + 1)
         actor = self.alg.get_policy()
         export_policy(actor, path.parent / "export" / path.stem, meta)
         latest = export_policy(actor, path.parent / "export", meta)  # the latest checkpoint's export, kept current

@@ -138,7 +138,8 @@ def _remove_run_files(out: Path) -> None:
 class StopRequest:
     """SIGINT / SIGTERM while training: the first asks to stop after the current iteration (and
     save), saying about how long that takes; a second abandons the iteration at once (the last
-    checkpoint stays as it is), except while a checkpoint is being written, which finishes first."""
+    finished one is saved first, where no checkpoint holds it yet), except while a checkpoint is
+    being written, which finishes first."""
 
     def __init__(self, seconds_left=lambda: None):
         self.signal: int | None = None
@@ -273,12 +274,14 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
     with Progress(10.0 if _rank() == 0 else float("inf")) as progress, quiet_stdout(verbose):
         progress.set("building the environment", BUILD_NOTE)  # warp and rsl-rl print start-up notes
         env = (WalkEnv if cfg.env.task == "walk" else DodgeEnv)(cfg, **env_options(cfg))
+        compile_note = progress.unshown(BUILD_NOTE)  # else the kernels the first step runs compile there
         progress.set(None)
     device = str(env.device)
     if device == "cuda:0" and torch.cuda.current_device() != 0:
         device = f"cuda:{torch.cuda.current_device()}"
     runner = PacmanRunner(env, rsl_rl_config(cfg, env), log_dir=str(out) if _rank() == 0 else None,
                           device=device, cfg=cfg, started=started, verbose=verbose)
+    runner.compile_note = compile_note
     replay = replay_note(cfg, env)
     if replay:
         _say(replay)
@@ -310,8 +313,8 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
             runner.learn(num_learning_iterations=cfg.train.max_iterations - runner.iterations_done,
                          init_at_random_ep_len=cfg.train.random_episode_start)
         except KeyboardInterrupt:
-            _abandoned(out, runner.iterations_done + 1, created)
-            raise SystemExit(130) from None
+            _abandoned(out, runner.under_way or runner.iterations_done + 1, created)
+            raise SystemExit(128 + (stop.signal or signal.SIGINT)) from None
     if device.startswith("cuda"):
         _say(f"peak GPU memory of the torch allocator: {torch.cuda.max_memory_allocated() / 2**30:.1f} GiB "
              "(warp's own buffers not counted)")
@@ -322,7 +325,8 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
 
 
 def _abandoned(out: Path, iteration: int, created: bool) -> None:
-    """The line of a run abandoned by a second Ctrl-C; without any checkpoint, its files go."""
+    """The line of a run abandoned by a second Ctrl-C (the runner saved the last finished
+    iteration, where it had one); without any checkpoint, its files go."""
     latest = out / "latest.pt"
     if latest.is_file():
         saved = torch.load(latest, weights_only=False, map_location="cpu", mmap=True)["iter"] + 1
