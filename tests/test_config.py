@@ -97,6 +97,21 @@ def test_cli_reports_bad_config_in_one_line(capsys):
     assert err.startswith("error:") and "unknown key 'env.bogus'" in err and "\n" not in err
 
 
+def test_a_binary_file_given_as_the_config_is_one_line_naming_it(tmp_path, capsys):
+    """A checkpoint (say) passed as ``--config``: one line naming the file, not a
+    UnicodeDecodeError that names none."""
+    binary = tmp_path / "latest.pt"
+    binary.write_bytes(b"PK\x03\x04\x14\x00\x80\xff\x00 not text")
+    with pytest.raises(ConfigError, match=r"latest.pt: not a YAML config \(a binary file: byte 6 is not UTF-8"):
+        load_config(binary)
+    with pytest.raises(SystemExit) as exit_:
+        cli.train_main(["--config", str(binary), "--run-dir", str(tmp_path / "run")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {binary.resolve()}: not a YAML config (a binary file: byte 6 is not UTF-8 text)", err
+    assert not (tmp_path / "run").exists()
+
+
 def test_module_entry_runs_the_console_scripts():
     """``python -m pacman_rl train|eval|play``: for machines that run the project from source."""
     import subprocess

@@ -290,6 +290,29 @@ def test_play_refuses_a_walk_policy_as_policy_and_a_dodge_policy_as_walk_policy(
                     "configs/walk.yaml, perception none): pass it as --policy"), line
 
 
+def test_a_missing_resume_file_is_reported_before_torch(tmp_path):
+    """Before torch is imported (8-36 s on a busy machine): one line, exit code 2."""
+    check = ("import sys\nfrom pacman_rl.cli import train_main\ntry:\n    train_main(sys.argv[1:])\n"
+             "except SystemExit as e:\n    print(e.code, 'torch' in sys.modules)\n")
+    missing = tmp_path / "run" / "latest.pt"
+    for args in (["--resume", str(missing)], ["--config", "link_cbf_state.yaml", "--resume", str(missing)]):
+        proc = subprocess.run([sys.executable, "-c", check, *args], capture_output=True, text=True, env=QUIET_ENV)
+        assert proc.stdout.strip() == "2 False", proc.stdout + proc.stderr
+        assert proc.stderr.strip() == f"error: checkpoint not found: {missing}", proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_key_set_twice_is_named_with_the_value_that_wins(tmp_path, capsys):
+    """``--set`` items apply in order and a later one wins (a command line adds to one that sets
+    defaults, as scripts/gpu_job.sh does), but not silently: one line names the winner."""
+    run = tmp_path / "run"
+    train("link_cbf_state.yaml", [*TINY, "device=cpu", "env.num_envs=4", "seed=3", "env.num_envs=2"],
+          run_dir=str(run))
+    out = capsys.readouterr().out.splitlines()
+    assert ("--set env.num_envs given 2 times: env.num_envs=2 wins (the last), not env.num_envs=4") in out, out
+    assert ", 2 worlds, run directory" in out[0] and not any("seed given" in line for line in out)
+
+
 def test_a_bad_override_names_the_override_not_the_file(tmp_path, capsys):
     from pacman_rl.cli import train_main
 

@@ -831,10 +831,15 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         raise ConfigError(f"{path}: 'defaults' chain loops back to itself")
     try:
         raw = yaml.safe_load(path.read_text()) or {}
+    except UnicodeDecodeError as err:  # a checkpoint, an export, an image ... given as a config
+        raise ConfigError(f"{path}: not a YAML config (a binary file: byte {err.start} is not UTF-8 text)") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read it ({err.strerror or type(err).__name__})") from None
     except yaml.YAMLError as err:
         line = getattr(getattr(err, "problem_mark", None), "line", None)
         where = f" line {line + 1}" if line is not None else ""
-        raise ConfigError(f"{path}{where}: not valid YAML ({getattr(err, 'problem', err)})") from None
+        problem = str(getattr(err, "problem", None) or err).strip().splitlines()[0]
+        raise ConfigError(f"{path}{where}: not valid YAML ({problem})") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: top level must be a mapping, got {type(raw).__name__}")
     parent = raw.pop("defaults", None)
@@ -1158,6 +1163,18 @@ def config_with_overrides(data: dict, overrides: list[str] | tuple[str, ...] = (
         node[keys[-1]] = value
         overridden[".".join(keys)] = f"--set {item}"
     return config_from_dict(data, source, overridden)
+
+
+def repeated_overrides(overrides: list[str] | tuple[str, ...]) -> list[str]:
+    """One line for each key that ``overrides`` set more than once to different values, naming
+    the item that wins: the last (``load_config`` applies them in order, so a command line can
+    add to one that sets defaults, as ``scripts/gpu_job.sh`` does)."""
+    given: dict[str, list[str]] = {}
+    for item in overrides:
+        if "=" in item:
+            given.setdefault(item.partition("=")[0].strip(), []).append(item.strip())
+    return [f"--set {key} given {len(items)} times: {items[-1]} wins (the last), not {', '.join(items[:-1])}"
+            for key, items in given.items() if len(set(items)) > 1]
 
 
 def overridden_keys(overrides: list[str] | tuple[str, ...]) -> set[str]:

@@ -134,10 +134,13 @@ def write_record(run_dir: Path, cfg, args: list[str], chosen: list[str], changes
 def check_quickly(config: str | None, overrides: list[str], resume: str | None) -> None:
     """The checks that need no torch, before ``pacman-train`` imports the learners: the config
     and every override (or, resuming without ``--config``, the overrides against the run's
-    record), and that there is something to start from. One-line ``ConfigError`` otherwise."""
+    record), that there is something to start from, and that a ``--resume`` path exists. One-line
+    ``ConfigError`` (``FileNotFoundError`` for the missing checkpoint) otherwise."""
     if config is None and resume is None:
         raise ConfigError("pacman-train needs --config (a new run) or --resume RUN/latest.pt (continue a run, "
                           "its config taken from the run)")
+    if resume is not None and not Path(resume).exists():  # checkpoint.resolve_resume's line, before torch
+        raise FileNotFoundError(f"checkpoint not found: {resume}")
     if config is not None:
         load_config(config, overrides)
     elif (record := record_beside(resume)) is not None:

@@ -35,6 +35,7 @@ from pacman_rl.config import (
     config_with_overrides,
     load_config,
     overridden_keys,
+    repeated_overrides,
 )
 from pacman_rl.rl import checkpoint as ckpt
 from pacman_rl.rl.checkpoint import RESUME_FORMAT, RESUME_LIMIT_BYTES, compact_checkpoint, expand_checkpoint  # noqa: F401
@@ -234,6 +235,7 @@ def train(config: str | None, overrides: list[str], run_dir: str | None = None, 
     loaded = ckpt.read_checkpoint(resume_path) if resume_path is not None else None
     device_name = resolve_device(load_config(config, overrides).device) if config is not None else None
     cfg, base, base_name, chosen, notes = _resolve(config, overrides, loaded, resume_path, device_name)
+    notes = [*repeated_overrides(overrides), *notes]  # said, not refused: a later --set adds to a script's
     if device_name is None:
         device_name = resolve_device(cfg.device)
     if cfg.env.barrier == "joint_cbf_filter":
