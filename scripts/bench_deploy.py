@@ -29,7 +29,6 @@ times per new frame pair are printed too.
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import sys
@@ -41,6 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from pacman_rl.cli import ScriptParser, positive_int, run_script  # noqa: E402
 from pacman_rl.config import load_config  # noqa: E402
 from pacman_rl.contract import actor_layout, export_policy, policy_metadata  # noqa: E402
 
@@ -131,8 +131,8 @@ def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_te
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=3000)
+    ap = ScriptParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=positive_int, default=3000)
     ap.add_argument("--perception", default="fixed_camera", choices=["fixed_camera", "state", "gimbal"])
     ap.add_argument("--ball-source", default="truth", choices=["truth", "estimator"],
                     help="a state policy's ball: the simulator's truth, or the head camera through estimator.py")
@@ -195,4 +195,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -22,7 +22,6 @@ with the projection the truth would give (how often each acts, how far their tar
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import platform
@@ -33,6 +32,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from pacman_rl.cli import ScriptParser, positive_int, run_script  # noqa: E402
 
 BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 """Time-since-launch bins, s."""
@@ -155,8 +156,8 @@ def markdown(result: dict) -> str:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--throws", type=int, default=200)
+    ap = ScriptParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--throws", type=positive_int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default=None, help="write the result as JSON here")
@@ -181,4 +182,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

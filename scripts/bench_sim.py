@@ -33,8 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 import mujoco_warp as mjw  # noqa: E402
 
+from pacman_rl.cli import ScriptParser, positive_float, positive_int, run_script  # noqa: E402
 from pacman_rl.config import load_config  # noqa: E402
 from pacman_rl.envs.dodge import DodgeEnv  # noqa: E402
+from pacman_rl.sim.batched import resolve_device  # noqa: E402
 
 
 def _sync(device: str) -> None:
@@ -110,13 +112,13 @@ def bench_render(env: DodgeEnv, seconds: float) -> float:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ScriptParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
-    ap.add_argument("--worlds", type=int, nargs="+", default=[4, 64])
+    ap.add_argument("--worlds", type=positive_int, nargs="+", default=[4, 64])
     ap.add_argument("--perception", nargs="+", default=["state"], choices=["state", "fixed_camera", "gimbal"])
     ap.add_argument("--barrier", nargs="+", default=["none"],
                     choices=["none", "link_cbf", "joint_cbf", "joint_cbf_filter"])
-    ap.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
+    ap.add_argument("--seconds", type=positive_float, default=5.0, help="timing window per measurement")
     ap.add_argument("--config", default="base.yaml")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--no-cuda-graph", action="store_true", help="run DodgeEnv.step eagerly (warp graphs only)")
@@ -124,6 +126,7 @@ def main(argv=None) -> None:
                     help="launch every warp kernel from Python (no captured warp graphs), baseline and env alike")
     ap.add_argument("--out", type=Path, default=None, help="write results as JSON here")
     args = ap.parse_args(argv)
+    resolve_device(args.device, fix="--device cpu, or --device auto")  # this script's flag, before any world
 
     rows = []
     cells = [(p, "none") for p in args.perception] + [("state", b) for b in args.barrier if b != "none"]
@@ -162,4 +165,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -13,24 +13,26 @@ from launch to first sight, and the worst throw. ``--set key=value`` overrides t
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
+from pacman_rl.cli import ScriptParser, positive_int, run_script
 from pacman_rl.eval.gimbal import measure_aim
+from pacman_rl.sim.batched import resolve_device
 
 AIMS = {"oracle": ("oracle", []), "tracker": ("tracker", []),
         "nominal (held)": ("tracker", ["env.tracker.max_rate=1e-6"])}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--throws", type=int, default=100)
+def main(argv=None) -> None:
+    ap = ScriptParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--throws", type=positive_int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--device", default="cpu", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    resolve_device(args.device, fix="--device cpu, or --device auto")  # this script's flag
     torch.set_num_threads(1)
     print(f"{args.throws} seeded throws (seed {args.seed}), statue robot, gimbal aimed by each aim; in view = "
           "share of the control steps from first sight to arrival")
@@ -47,4 +49,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

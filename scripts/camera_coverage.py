@@ -25,6 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from pacman_rl.cli import ScriptParser, positive_float, run_script  # noqa: E402
 from pacman_rl.deploy.reprojection import (  # noqa: E402
     MOUNTS,
     NOMINAL_D435I_COLOR,
@@ -47,11 +48,18 @@ def _span(r) -> str:
     return "none" if r is None else f"{r[0]:+.1f}° to {r[1]:+.1f}°"
 
 
+def _field_of_view(text: str) -> float:
+    value = positive_float(text)
+    if value >= 180:
+        raise argparse.ArgumentTypeError(f"must be below 180 degrees, got {text}")
+    return value
+
+
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--fovy", type=float, default=54.0, help="the policy's vertical field of view, degrees")
+    ap = ScriptParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fovy", type=_field_of_view, default=54.0, help="the policy's vertical field of view, degrees")
     ap.add_argument("--pitch", type=float, default=20.0, help="the policy's camera pitch above the torso's x, degrees")
-    ap.add_argument("--depths", type=float, nargs="+", default=[0.5, 1.0, 2.0, 3.0])
+    ap.add_argument("--depths", type=positive_float, nargs="+", default=[0.5, 1.0, 2.0, 3.0])
     args = ap.parse_args(argv)
     trained = TrainedCamera(args.fovy, args.pitch, 64, 36)
     hfov = 2 * math.degrees(math.atan(16 / 9 * math.tan(math.radians(args.fovy) / 2)))
@@ -71,4 +79,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

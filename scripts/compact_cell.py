@@ -99,4 +99,6 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from pacman_rl.cli import run_script
+
+    run_script(lambda: main(sys.argv[1:]))

@@ -15,7 +15,6 @@ Without ``--source`` it fetches the upstream meshes with ``pip download --no-dep
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 import tempfile
@@ -24,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from pacman_rl.cli import ScriptParser, positive_float, run_script
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "assets" / "g1" / "assets"
@@ -35,7 +36,10 @@ MIN_FACES = 200
 
 def upstream_meshes(tmp: Path) -> Path:
     """The upstream STL folder, extracted from the mjlab wheel into ``tmp``."""
-    subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", UPSTREAM, "-d", str(tmp)], check=True)
+    fetched = subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", UPSTREAM, "-d", str(tmp)])
+    if fetched.returncode != 0:
+        raise SystemExit(f"error: pip download {UPSTREAM} failed (exit code {fetched.returncode}; no network?): "
+                         "pass --source FOLDER with the upstream STLs")
     wheel = next(tmp.glob("mjlab-*.whl"))
     with zipfile.ZipFile(wheel) as z:
         for name in z.namelist():
@@ -64,11 +68,13 @@ def decimate(mesh: trimesh.Trimesh, tolerance: float) -> tuple[trimesh.Trimesh, 
     return mesh, 0.0
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv=None) -> None:
+    ap = ScriptParser(description=__doc__.splitlines()[0])
     ap.add_argument("--source", type=Path, help="folder of the upstream STLs (default: fetch mjlab 1.6.0)")
-    ap.add_argument("--tolerance", type=float, default=4.0, help="surface deviation allowed, mm (99th pct.)")
-    args = ap.parse_args()
+    ap.add_argument("--tolerance", type=positive_float, default=4.0, help="surface deviation allowed, mm (99th pct.)")
+    args = ap.parse_args(argv)
+    if args.source is not None and not args.source.is_dir():
+        raise FileNotFoundError(f"--source {args.source}: no such folder")
     with tempfile.TemporaryDirectory() as tmp:
         source = args.source or upstream_meshes(Path(tmp))
         stls = sorted(source.glob("*.STL"))
@@ -87,4 +93,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -11,7 +11,6 @@ clip whose arrays are unchanged on disk is left as it is (file and preview), so 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from pacman_rl.cli import ScriptParser, run_script  # noqa: E402
 from pacman_rl.motions import plausibility  # noqa: E402
 from pacman_rl.motions.clip import CONTROL_FPS, MotionClip  # noqa: E402
 from pacman_rl.motions.features import MOTION_DIR  # noqa: E402
@@ -102,12 +102,14 @@ def unchanged(clip: MotionClip, path: Path) -> bool:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ScriptParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=MOTION_DIR, help="output folder (default: the repo's motions/)")
     parser.add_argument("--only", nargs="+", metavar="CLIP",
                         help=f"clips to make (of: {', '.join(s.name for s in CLIPS)})")
     parser.add_argument("--no-previews", action="store_true", help="skip the contact-sheet PNGs")
     args = parser.parse_args()
+    if args.out.exists() and not args.out.is_dir():
+        raise FileExistsError(f"--out {args.out}: a file, not a folder")
     try:
         specs = [clip_spec(n) for n in args.only] if args.only else list(CLIPS)
     except KeyError as err:
@@ -147,4 +149,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_script(lambda: sys.exit(main()))

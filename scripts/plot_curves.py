@@ -12,21 +12,36 @@ K iterations (resolved-throw weighted) so the rates of small iterations do not d
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 from pathlib import Path
+
+from pacman_rl.cli import ScriptParser, positive_int, run_script
+
+COLUMNS = ("env_steps", "wall_seconds", "throws_resolved", "success_rate", "throw_hit_rate", "throw_fall_rate")
+"""The columns of a ``curve.csv`` the plot reads."""
 
 
 def read_curve(path: Path) -> dict[str, list[float]]:
     """The columns of a ``curve.csv`` (or a published cell's ``curve.csv.gz``)."""
     import gzip
 
-    with (gzip.open(path, "rt", newline="") if path.suffix == ".gz" else open(path, newline="")) as f:
-        rows = list(csv.DictReader(f))
+    if not path.is_file():
+        raise FileNotFoundError(f"curve not found: {path} (a run directory's curve.csv, or a cell's curve.csv.gz)")
+    try:
+        with (gzip.open(path, "rt", newline="") if path.suffix == ".gz" else open(path, newline="")) as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: not a readable curve.csv ({type(err).__name__}: {err})") from None
     if not rows:
-        raise SystemExit(f"error: {path}: no rows")
-    return {k: [float(r[k]) if r[k] not in ("", "nan") else math.nan for r in rows] for k in rows[0]}
+        raise ValueError(f"{path}: no rows")
+    missing = [k for k in COLUMNS if k not in rows[0]]
+    if missing:
+        raise ValueError(f"{path}: not a curve.csv of pacman-train (no column {', '.join(missing)})")
+    try:
+        return {k: [float(r[k]) if r[k] not in ("", "nan", None) else math.nan for r in rows] for k in COLUMNS}
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
 
 
 def smoothed(rate: list[float], weight: list[float], k: int) -> list[float]:
@@ -43,10 +58,11 @@ def smoothed(rate: list[float], weight: list[float], k: int) -> list[float]:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ScriptParser(description=__doc__.splitlines()[0])
     ap.add_argument("curves", nargs="+", help="[LABEL=]path/to/curve.csv")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--smooth", type=int, default=None, help="iterations averaged (default: 1 %% of the run's, ≥ 10)")
+    ap.add_argument("--smooth", type=positive_int, default=None,
+                    help="iterations averaged (default: 1 %% of the run's, ≥ 10)")
     ap.add_argument("--title", default="")
     args = ap.parse_args(argv)
 
@@ -86,4 +102,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

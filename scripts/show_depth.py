@@ -20,6 +20,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from pacman_rl.cli import ScriptParser, positive_int, run_script  # noqa: E402
 from pacman_rl.config import load_config  # noqa: E402
 from pacman_rl.envs.dodge import DodgeEnv  # noqa: E402
 from pacman_rl.envs.launcher import seeded_throws  # noqa: E402
@@ -29,10 +30,10 @@ SCALE = 8
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ScriptParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("depth_strip.png"))
-    ap.add_argument("--worlds", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--worlds", type=positive_int, default=4)
+    ap.add_argument("--steps", type=positive_int, default=40)
     ap.add_argument("--perception", default="fixed_camera", choices=["fixed_camera", "gimbal"])
     ap.add_argument("--randomize", action="store_true", help="show the training-time corruptions")
     ap.add_argument("--seed", type=int, default=0)
@@ -77,4 +78,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -536,6 +536,56 @@ def test_cuda_without_cuda_names_each_commands_own_flag(tmp_path, capsys):
     assert not (tmp_path / "out").exists() and not (tmp_path / "run").exists()
 
 
+def _script_error(capsys, monkeypatch, script: str, *argv) -> str:
+    """``python scripts/<script> argv`` (run in this process, as ``__main__``) must fail: its one
+    stderr line (exit code 2, no traceback)."""
+    import runpy
+
+    path = PROJECT_ROOT / "scripts" / script
+    monkeypatch.setattr(sys, "argv", [str(path), *argv])
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the scripts put src/ in front
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(path), run_name="__main__")
+    assert exit_.value.code == 2, (script, argv, exit_.value.code)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_the_scripts_fail_in_one_line_naming_their_own_flags(tmp_path, capsys, monkeypatch):
+    """Bad input to ``scripts/*.py`` (no CUDA device, a bad flag value, a missing or foreign file)
+    is one line naming the script's own flag or the file, as the console scripts do."""
+    if not torch.cuda.is_available():
+        for script in ("bench_sim.py", "bench_tracker.py"):
+            line = _script_error(capsys, monkeypatch, script, "--device", "cuda")
+            assert line == ("error: device cuda asked for, but torch sees no CUDA device on this machine: use "
+                            "--device cpu, or --device auto"), (script, line)
+    not_a_curve = tmp_path / "throws.csv"
+    not_a_curve.write_text("seed,speed\n0,3.0\n")
+    cases = [("bench_sim.py", ["--worlds", "0"], "error: argument --worlds: must be ≥ 1, got 0 (bench_sim.py --help"),
+             ("bench_sim.py", ["--device", "cpu", "--config", "nope.yaml"], "error: config file not found: nope.yaml"),
+             ("bench_sim.py", ["--device", "cpu", "--worlds", "2", "--set", "env.num_envz=2"],
+              "error: --set env.num_envz=2: unknown key 'env.num_envz'"),
+             ("bench_deploy.py", ["--steps", "0"], "error: argument --steps: must be ≥ 1, got 0"),
+             ("bench_estimator.py", ["--throws", "-1"], "error: argument --throws: must be ≥ 1, got -1"),
+             ("bench_tracker.py", ["--throws", "0"], "error: argument --throws: must be ≥ 1, got 0"),
+             ("camera_coverage.py", ["--fovy", "200"], "error: argument --fovy: must be below 180 degrees, got 200"),
+             ("show_depth.py", ["--steps", "0"], "error: argument --steps: must be ≥ 1, got 0"),
+             ("plot_curves.py", [str(tmp_path / "curve.csv"), "--out", str(tmp_path / "c.png")],
+              f"error: curve not found: {tmp_path / 'curve.csv'}"),
+             ("plot_curves.py", [str(not_a_curve), "--out", str(tmp_path / "c.png")],
+              f"error: {not_a_curve}: not a curve.csv of pacman-train (no column env_steps, wall_seconds"),
+             ("compact_cell.py", [str(tmp_path / "nocell")],
+              f"error: compact_cell: no exported policy (policy.pt + policy.json) at {tmp_path / 'nocell'}"),
+             ("decimate_meshes.py", ["--source", str(tmp_path / "nosuch")],
+              f"error: --source {tmp_path / 'nosuch'}: no such folder"),
+             ("make_motions.py", ["--out", str(not_a_curve)], f"error: --out {not_a_curve}: a file, not a folder")]
+    for script, argv, start in cases:
+        line = _script_error(capsys, monkeypatch, script, *argv)
+        assert line.startswith(start), (script, line)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["throws.csv"]
+
+
 def test_eval_world_counts_must_be_positive(tmp_path, capsys):
     from pacman_rl.cli import eval_main
 
