@@ -105,13 +105,22 @@ def test_bad_training_input(tmp_path):
 
 def test_two_processes_with_gloo(tmp_path):
     """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes and
-    prints alone (the header and the iteration line once, not once per process)."""
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    prints alone (the header and the iteration line once, not once per process). torchrun's own
+    ``torchelastic_*`` folders go to a temporary folder of the test's, removed after it (they
+    were left in /tmp at every run)."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="1", TMPDIR=str(tmp))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
            shutil.which("pacman-train"), "--config", "none_state.yaml", "--run-dir", str(tmp_path / "run"),
            "--set", *TINY, _amp(), "train.max_iterations=1", "env.num_envs=4"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+        left = list(tmp.glob("torchelastic_*"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert left, "torchrun wrote its torchelastic_* folders elsewhere (into /tmp?)"
     assert (tmp_path / "run" / "latest.pt").is_file()
     assert len(list((tmp_path / "run").glob("events.out.tfevents*"))) == 1  # only rank 0 logs
     assert proc.stdout.count("pacman-train none_state.yaml: PPO on cpu") == 1, proc.stdout
