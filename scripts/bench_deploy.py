@@ -186,7 +186,8 @@ def main(argv=None) -> None:
            "camera": camera_name + (f", mount {args.camera_mount}" if camera is not None else ""),
            "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
            "p99_ms": round(float(np.percentile(lat, 99)), 3), "worst_ms": round(float(lat.max()), 3),
-           "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "mode_switches": stats.switches,
+           "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "over_4ms": int((lat > 4.0).sum()),
+           "worst_at_step": int(lat.argmax()), "mode_switches": stats.switches,
            "throws": stats.throws, "machine": f"{platform.processor() or platform.machine()}, torch "
                                              f"{torch.__version__}, {torch.get_num_threads()} thread"}
     if stage_ms:

@@ -235,7 +235,7 @@ def test_wandering_handover_worlds_walk_on_random_commands_until_the_throw(walk_
     for _ in range(40):  # 0.8 s, before any throw: the walk policy acts on its wandering command
         env.step(torch.zeros(6, 29))
         assert env.walk_acting.all()
-        assert torch.equal(env.commands, env.wander_command)
+        assert torch.equal(env.commands, env.random_command)
         assert ((env.commands >= lo) & (env.commands <= hi)).all()
         seen.append(env.commands.clone())
     changes = sum(int((a != b).any(-1).sum()) for a, b in zip(seen, seen[1:]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -20,10 +21,12 @@ def rotate_inverse(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (quat_to_matrix(q).transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
 
 
-def projected_gravity(q: torch.Tensor) -> torch.Tensor:
-    """Unit gravity direction (0, 0, −1) in the body frame of ``q`` (…, 4) → (…, 3)."""
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([2 * (w * y - x * z), -2 * (y * z + w * x), -(1 - 2 * (x * x + y * y))], dim=-1)
+def projected_gravity(q):
+    """Unit gravity direction (0, 0, −1) in the body frame of ``q`` (…, 4) → (…, 3): torch tensors,
+    or numpy arrays (one robot's deploy loop)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xp = np if isinstance(q, np.ndarray) else torch
+    return xp.stack([2 * (w * y - x * z), -2 * (y * z + w * x), -(1 - 2 * (x * x + y * y))], -1)
 
 
 def yaw_of(q: torch.Tensor) -> torch.Tensor:

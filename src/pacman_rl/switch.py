@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 BLEND_S = 0.5
@@ -57,30 +58,44 @@ def live_track(ball_pos_w: torch.Tensor, ball_vel_w: torch.Tensor, valid: torch.
     return valid & (closing > min_closing_speed) & (ball_pos_w[..., 2] > floor_height + min_height)
 
 
-def goto_command(pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor, home_yaw: torch.Tensor,
-                 gain: float = GOTO_GAIN, heading_gain: float = GOTO_HEADING_GAIN, limits=GOTO_LIMITS,
-                 max_speed: float = math.inf) -> torch.Tensor:
+def _xp(x):
+    """The array module of ``x``: numpy for numpy arrays (one robot: no torch per-op cost), else torch."""
+    return np if isinstance(x, np.ndarray) else torch
+
+
+def _norm(v):
+    """(N,) Euclidean norm over the last axis, torch or numpy."""
+    return ((v * v).sum(-1)) ** 0.5
+
+
+def goto_command(pos_xy, yaw, home_xy, home_yaw, gain: float = GOTO_GAIN, heading_gain: float = GOTO_HEADING_GAIN,
+                 limits=GOTO_LIMITS, max_speed: float = math.inf):
     """(N, 3) body-frame twist (vx, vy, ωz) toward the station: proportional on the position error
     (heading frame) and on the heading error, clipped per axis to ``limits`` (a tuple, or a (3,)
-    tensor on the device so a step makes no host copy) and the linear part's norm to ``max_speed``."""
+    tensor on the device so a step makes no host copy) and the linear part's norm to ``max_speed``.
+    Torch tensors or numpy arrays alike."""
+    xp = _xp(pos_xy)
     err = home_xy - pos_xy
-    c, s = torch.cos(yaw), torch.sin(yaw)
+    c, s = xp.cos(yaw), xp.sin(yaw)
     ex, ey = c * err[:, 0] + s * err[:, 1], -s * err[:, 0] + c * err[:, 1]
-    dyaw = torch.atan2(torch.sin(home_yaw - yaw), torch.cos(home_yaw - yaw))
-    cmd = torch.stack([gain * ex, gain * ey, heading_gain * dyaw], dim=-1)
-    lim = limits if torch.is_tensor(limits) else torch.tensor(limits, device=cmd.device, dtype=cmd.dtype)
-    cmd = torch.maximum(torch.minimum(cmd, lim), -lim)
+    dyaw = xp.arctan2(xp.sin(home_yaw - yaw), xp.cos(home_yaw - yaw))
+    cmd = xp.stack([gain * ex, gain * ey, heading_gain * dyaw], -1)
+    if xp is np:
+        lim = np.asarray(limits, dtype=cmd.dtype)
+    else:
+        lim = limits if torch.is_tensor(limits) else torch.tensor(limits, device=cmd.device, dtype=cmd.dtype)
+    cmd = xp.maximum(xp.minimum(cmd, lim), -lim)
     if math.isfinite(max_speed):
-        speed = cmd[:, :2].norm(dim=-1, keepdim=True)
-        cmd = torch.cat([cmd[:, :2] * (max_speed / speed.clamp_min(max_speed)), cmd[:, 2:]], dim=-1)
+        speed = _norm(cmd[:, :2])[:, None]
+        cmd = xp.concatenate([cmd[:, :2] * (max_speed / speed.clip(min=max_speed)), cmd[:, 2:]], -1)
     return cmd
 
 
-def at_home(pos_xy: torch.Tensor, yaw: torch.Tensor, speed: torch.Tensor, home_xy: torch.Tensor,
-            home_yaw: torch.Tensor) -> torch.Tensor:
-    """(N,) bool: at the station, facing its heading, and (nearly) still."""
-    dyaw = torch.atan2(torch.sin(yaw - home_yaw), torch.cos(yaw - home_yaw)).abs()
-    return ((pos_xy - home_xy).norm(dim=-1) < HOME_POS) & (dyaw < HOME_YAW) & (speed < STILL_SPEED)
+def at_home(pos_xy, yaw, speed, home_xy, home_yaw):
+    """(N,) bool: at the station, facing its heading, and (nearly) still (torch or numpy)."""
+    xp = _xp(pos_xy)
+    dyaw = abs(xp.arctan2(xp.sin(yaw - home_yaw), xp.cos(yaw - home_yaw)))
+    return (_norm(pos_xy - home_xy) < HOME_POS) & (dyaw < HOME_YAW) & (speed < STILL_SPEED)
 
 
 class ModeSwitch:
@@ -99,75 +114,90 @@ class ModeSwitch:
     """
 
     def __init__(self, n: int, dt: float, device="cpu", handover: str = "station"):
+        """``device``: a torch device, or ``"numpy"``: the state in numpy arrays, for one robot
+        (the deploy loop: torch's per-operation cost on tensors of one element is most of a step)."""
         if handover not in HANDOVERS:
             raise ValueError(f"handover {handover!r}: expected one of {', '.join(HANDOVERS)}")
         self.dt = dt
         self.handover = handover
         self.start = WALK if handover == "throw" else DODGE
         """The mode a robot starts in (and restarts in after a respawn): the policy that holds the station."""
-        self.mode = torch.full((n,), self.start, dtype=torch.long, device=device)
-        self.weight = torch.full((n,), float(self.start == DODGE), device=device)
+        if device == "numpy":
+            full = lambda value, dtype: np.full(n, value, dtype=dtype)  # noqa: E731
+            long, real, boolean = np.int64, np.float32, np.bool_
+        else:
+            full = lambda value, dtype: torch.full((n,), value, dtype=dtype, device=device)  # noqa: E731
+            long, real, boolean = torch.long, torch.float32, torch.bool
+        self.mode = full(self.start, long)
+        self.weight = full(float(self.start == DODGE), real)
         """(N,) weight of the dodge policy's action (1: dodge alone, 0: walk alone)."""
-        self.since_ball = torch.zeros(n, device=device)
-        self.seen_ball = torch.zeros(n, dtype=torch.bool, device=device)
-        self.arrived = torch.zeros(n, dtype=torch.bool, device=device)
+        self.since_ball = full(0.0, real)
+        self.seen_ball = full(False, boolean)
+        self.arrived = full(False, boolean)
         """(N,) ``throw``: the walk policy has reached the station since it took over (zero command)."""
-        self.last_xy: torch.Tensor | None = None
+        self.last_xy = None
+        self._xp = np if device == "numpy" else torch
 
     def restart(self, mask: torch.Tensor) -> None:
         """The robots of ``mask`` (N,) start over at their station (a respawn): in the starting mode
         at full weight, no ball seen."""
-        self.mode = torch.where(mask, self.start, self.mode)
-        self.weight = torch.where(mask, float(self.start == DODGE), self.weight)
-        self.since_ball = torch.where(mask, 0.0, self.since_ball)
+        xp = self._xp
+        self.mode = xp.where(mask, self.start, self.mode)
+        self.weight = xp.where(mask, float(self.start == DODGE), self.weight)
+        self.since_ball = xp.where(mask, 0.0, self.since_ball)
         self.seen_ball &= ~mask
         self.arrived &= ~mask
 
     def teleported(self, mask: torch.Tensor, pos_xy: torch.Tensor) -> None:
         """The robots of ``mask`` were moved to ``pos_xy`` (N, 2) between steps: no speed from it."""
+        xp = self._xp
         if self.last_xy is not None:
-            self.last_xy = torch.where(mask.unsqueeze(-1), pos_xy, self.last_xy)
+            self.last_xy = xp.where(mask[:, None], pos_xy, self.last_xy)
 
     def update(self, ball_live: torch.Tensor, pos_xy: torch.Tensor, yaw: torch.Tensor,
                home_xy: torch.Tensor, home_yaw: torch.Tensor) -> torch.Tensor:
         """(N,) the mode for this step's action; see the class docstring for the rules."""
-        speed = (torch.zeros_like(yaw) if self.last_xy is None
-                 else (pos_xy - self.last_xy).norm(dim=-1) / self.dt)
-        self.last_xy = pos_xy.clone()
-        self.since_ball = torch.where(ball_live, torch.zeros_like(self.since_ball), self.since_ball + self.dt)
+        xp = self._xp
+        speed = (xp.zeros_like(yaw) if self.last_xy is None
+                 else _norm(pos_xy - self.last_xy) / self.dt)
+        self.last_xy = pos_xy + 0.0  # a copy
+        self.since_ball = xp.where(ball_live, xp.zeros_like(self.since_ball), self.since_ball + self.dt)
         self.seen_ball |= ball_live
         passed = self.seen_ball & ~ball_live & (self.since_ball >= PASSED_S - 1e-9)
         home = at_home(pos_xy, yaw, speed, home_xy, home_yaw)
         if self.handover == "throw":
             to_walk = (self.mode == DODGE) & passed
             to_dodge = (self.mode == WALK) & ball_live
-            self.weight = torch.where(to_dodge, torch.ones_like(self.weight), self.weight)  # no blend
-            dyaw = torch.atan2(torch.sin(yaw - home_yaw), torch.cos(yaw - home_yaw)).abs()
-            drifted = ((pos_xy - home_xy).norm(dim=-1) > 2 * HOME_POS) | (dyaw > 2 * HOME_YAW)
+            self.weight = xp.where(to_dodge, xp.ones_like(self.weight), self.weight)  # no blend
+            dyaw = abs(xp.arctan2(xp.sin(yaw - home_yaw), xp.cos(yaw - home_yaw)))
+            drifted = (_norm(pos_xy - home_xy) > 2 * HOME_POS) | (dyaw > 2 * HOME_YAW)
             walking = (self.mode == WALK) & ~to_dodge
             self.arrived = walking & ((self.arrived & ~drifted) | home)
         else:
             to_walk = (self.mode == DODGE) & passed & ~home
             to_dodge = (self.mode == WALK) & home
         self.seen_ball &= ~((self.mode == DODGE) & passed)
-        self.mode = torch.where(to_walk, WALK, torch.where(to_dodge, DODGE, self.mode))
+        self.mode = xp.where(to_walk, WALK, xp.where(to_dodge, DODGE, self.mode))
         return self.mode
 
     def force(self, mask: torch.Tensor, mode: int) -> None:
         """Put the robots of ``mask`` (N,) in ``mode`` now."""
-        self.mode = torch.where(mask, mode, self.mode)
+        xp = self._xp
+        self.mode = xp.where(mask, mode, self.mode)
 
     def command(self, pos_xy: torch.Tensor, yaw: torch.Tensor, home_xy: torch.Tensor,
                 home_yaw: torch.Tensor) -> torch.Tensor:
         """(N, 3) the walk policy's command: toward the station while walking (under ``throw``
         zero once it has arrived), zero while dodging."""
+        xp = self._xp
         cmd = goto_command(pos_xy, yaw, home_xy, home_yaw)
         walking = (self.mode == WALK) & ~self.arrived
-        return torch.where(walking.unsqueeze(-1), cmd, torch.zeros_like(cmd))
+        return xp.where(walking[:, None], cmd, xp.zeros_like(cmd))
 
     def mix(self, a_dodge: torch.Tensor, a_walk: torch.Tensor) -> torch.Tensor:
         """(N, 29) this step's action: the weights move one step toward each robot's mode first."""
-        toward = torch.where(self.mode == DODGE, 1.0, -1.0)
-        self.weight = (self.weight + toward * self.dt / BLEND_S).clamp(0.0, 1.0)
-        w = self.weight.unsqueeze(-1)
+        xp = self._xp
+        toward = xp.where(self.mode == DODGE, 1.0, -1.0)
+        self.weight = (self.weight + toward * self.dt / BLEND_S).clip(0.0, 1.0)
+        w = self.weight[:, None]
         return w * a_dodge + (1 - w) * a_walk

@@ -39,7 +39,7 @@ SHUTDOWN_S = 1.0
 
 def projected_gravity_np(quat: np.ndarray) -> np.ndarray:
     """Gravity direction in the pelvis frame for one (4,) w x y z quaternion (the training formula)."""
-    return projected_gravity(torch.as_tensor(quat, dtype=torch.float64)).numpy()
+    return projected_gravity(np.asarray(quat, dtype=np.float64))
 
 
 @dataclass
@@ -95,9 +95,8 @@ def goto_commands(xy, yaw: float, home_xy, home_yaw: float) -> np.ndarray:
     the walking-dodge policy's command source when nobody holds a joystick."""
     from pacman_rl.switch import goto_command
 
-    t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1)  # noqa: E731
-    return goto_command(t(xy), torch.tensor([yaw], dtype=torch.float32), t(home_xy),
-                        torch.tensor([home_yaw], dtype=torch.float32))[0].double().numpy()
+    t = lambda x: np.asarray(x, dtype=np.float64).reshape(1, -1)  # noqa: E731
+    return goto_command(t(xy), np.array([yaw], dtype=np.float64), t(home_xy), np.array([home_yaw]))[0]
 
 
 def constant_command(vx: float, vy: float, wz: float):
@@ -163,7 +162,7 @@ class DeployLoop:
         self.true_ball = None
         """The backend's ball state read this step (for recordings; None where it has none)."""
         # without a walk policy the dodge policy acts alone, and the switch (station: dodge at weight 1) says so
-        self.switch = ModeSwitch(1, self.dt, handover=handover if self.walk is not None else "station")
+        self.switch = ModeSwitch(1, self.dt, "numpy", handover=handover if self.walk is not None else "station")
         """Walk ↔ dodge (with a walk policy): by default the paper's hand-over, the walk policy
         keeping the robot until a throw is detected (``switch.HANDOVERS``)."""
         self.stats = LoopStats(filter_acting=0 if self.filter is not None else None)
@@ -233,13 +232,13 @@ class DeployLoop:
             ball = self.backend.ball_state() if BALL_STATE in caps else None
             self.true_ball = ball
         if walking:  # who acts now: the switch decides from this step's pose and ball (switch.HANDOVERS)
-            t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1)  # noqa: E731
-            pos, yaw_t = t(xy), torch.tensor([yaw], dtype=torch.float32)
-            home, home_yaw = t(self.home_xy), torch.tensor([self.home_yaw], dtype=torch.float32)
+            t = lambda x: np.asarray(x, dtype=np.float64).reshape(1, -1)  # noqa: E731  (numpy: one robot)
+            pos, yaw_t = t(xy), np.array([yaw], dtype=np.float64)
+            home, home_yaw = t(self.home_xy), np.array([self.home_yaw], dtype=np.float64)
             before = int(self.switch.mode[0])
             # a live throw (switch.live_track): by the robot's own eyes where it has them, else the ball state
             live = (seen if seen is not None else ball).live
-            self.switch.update(torch.tensor([live]), pos, yaw_t, home, home_yaw)
+            self.switch.update(np.array([bool(live)]), pos, yaw_t, home, home_yaw)
             self.stats.switches += int(self.switch.mode[0]) != before
         if self.commands is not None:
             self.command = np.asarray(self.commands(xy, yaw, self.home_xy, self.home_yaw), dtype=np.float64)
@@ -248,10 +247,13 @@ class DeployLoop:
         a_dodge = self.dodge.act(obs)
         action = a_dodge
         if walking:
-            command = self.switch.command(pos, yaw_t, home, home_yaw)[0].double().numpy()
+            command = self.switch.command(pos, yaw_t, home, home_yaw)[0]
             walk_obs = (self.walk.builder.push if self._started else self.walk.builder.reset)(
                 self._terms(state, command, self.walk, ball))
-            action = self.switch.mix(t(a_dodge), t(self.walk.act(walk_obs)))[0].double().numpy()
+            # the walk policy's action counts unless the dodge policy acts alone (its weight 1, in its mode)
+            alone = int(self.switch.mode[0]) != WALK and float(self.switch.weight[0]) >= 1.0
+            a_walk = np.zeros_like(a_dodge) if alone else self.walk.act(walk_obs)
+            action = self.switch.mix(t(a_dodge), t(a_walk))[0]
         self._started = True
         q_target = self.dodge.default + self.dodge.scale * action
         if self.filter is not None:  # +filter: the Joint-CBF projection of the target, with this step's ball

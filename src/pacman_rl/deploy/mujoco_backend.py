@@ -108,6 +108,9 @@ class MujocoBackend(RobotBackend):
         self.live_time = ThrowCfg().max_flight
         self.model = build_model(self.cfg, gimbal=gimbal)
         self.data = mujoco.MjData(self.model)
+        self._frame = None
+        """The last rendered camera frame with its key (time, pose)."""
+        self._camera_used = False
         self.index = SceneIndex.from_model(self.model)
         self.width, self.height = image_size
         self.substeps = self.cfg.substeps
@@ -170,6 +173,8 @@ class MujocoBackend(RobotBackend):
                                           self._collapse, self.control_dt, self.env_cfg)
         self._events = {"hit": bool(hit), "fell": bool(fell[0])}
         self._update_ball()
+        if self._camera_used:  # the next frame, captured while the robot moved (not on the loop's time)
+            self._frame = ((float(self.data.time), self.data.qpos.tobytes()), self._render())
 
     def _apply_motor_model(self, q_target: np.ndarray) -> None:
         """Write ``g1.motor_command`` for the current state: the joints' servo ctrl (29,) and their
@@ -234,7 +239,19 @@ class MujocoBackend(RobotBackend):
         return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
     def camera(self) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W) planar depth in metres (inf where no hit) and (H, W) bool ball mask."""
+        """(H, W) planar depth in metres (inf where no hit) and (H, W) bool ball mask of the current
+        state. Once read, the camera renders its next frame in ``send_targets``, after the physics,
+        as a real camera captures while the robot moves: reading it then costs the loop nothing. A
+        frame is the current state's only (its time and pose are its key); any other state renders."""
+        self._camera_used = True
+        key = (float(self.data.time), self.data.qpos.tobytes())
+        if self._frame is not None and self._frame[0] == key:
+            return self._frame[1]
+        image = self._render()
+        self._frame = (key, image)
+        return image
+
+    def _render(self) -> tuple[np.ndarray, np.ndarray]:
         d, cam = self.data, self.index.camera
         rot = d.cam_xmat[cam].reshape(3, 3)
         vec = (self._rays @ rot.T).reshape(-1)
