@@ -124,3 +124,19 @@ def test_one_policy_deploy_loop_walks_on_its_command_and_never_switches(monkeypa
     moved = backend.data.qpos[:2] - start
     print("moved", moved)
     assert moved[0] > 0.1 and moved[0] > abs(moved[1])  # the state policy walks forward on it (its walk-home worlds)
+
+
+def test_pacman_play_takes_a_command_for_one_policy_and_refuses_it_beside_a_walk_policy(capsys):
+    import pytest
+
+    from pacman_rl import cli
+
+    base = ["--policy", "policies/link_cbf_state/export", "--seconds", "0.2", "--throws", "0", "--no-realtime"]
+    cli.play_main([*base, "--command", "0.3,0,0"])
+    assert "mode switches 0" in capsys.readouterr().out
+    for extra, message in ((["--command", "fast"], "--command 'fast': expected goto or VX,VY,WZ"),
+                           (["--command", "goto", "--walk-policy", "results/walk_cpu/export"],
+                            "--command is for one policy that walks and dodges")):
+        with pytest.raises(SystemExit) as exit_:
+            cli.play_main([*base, *extra])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err

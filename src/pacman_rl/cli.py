@@ -330,6 +330,10 @@ def play_main(argv=None) -> None:
     ap.add_argument("--gimbal-aim", default=None, choices=["oracle", "tracker"],
                     help="mujoco backend, gimbal policy: what points the gimbal, the true ball (oracle) or the robot's "
                          "estimate from its own camera (tracker); default: the one it was trained with (policy.json)")
+    ap.add_argument("--command", default=None, metavar="goto|VX,VY,WZ",
+                    help="one policy that walks and dodges (no --walk-policy): its velocity command, the go-to "
+                         "controller's back to where the robot started (goto: the default for a walking-dodge "
+                         "policy) or a constant body-frame twist, m/s and rad/s (a joystick held still)")
     ap.add_argument("--handover", default="throw", choices=["throw", "station"],
                     help="with --walk-policy: the walk policy keeps the robot until a throw is detected, then the "
                          "dodge policy takes over at once (throw, the paper's), or the dodge policy takes over once "
@@ -401,7 +405,7 @@ def play_main(argv=None) -> None:
                 recorder = LoopRecorder(args.record)
             loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=not args.no_realtime,
                               recorder=recorder, ball_source=args.ball_source, barrier_filter=args.barrier_filter,
-                              handover=args.handover)
+                              handover=args.handover, commands=_command_source(args, meta))
         except BaseException:  # the loop never ran: stop a real camera (its recording), command nothing
             _close_camera(getattr(backend, "_camera", None))
             raise
@@ -412,6 +416,27 @@ def play_main(argv=None) -> None:
             raise SystemExit(130)
 
     _run(run, ap.parse_args(argv))
+
+
+def _command_source(args, meta: dict):
+    """``--command``: the one walking-dodge policy's velocity command source (None: zero, the
+    paper's standing dodge policy); a walking-dodge export (trained with ``env.walking``) without a
+    walk policy walks on the go-to controller unless told otherwise."""
+    from pacman_rl.deploy.loop import constant_command, goto_commands
+
+    walking = float((((meta.get("config") or {}).get("env") or {}).get("walking") or {}).get("fraction", 0.0)) > 0
+    text = args.command if args.command is not None else ("goto" if walking and args.walk_policy is None else None)
+    if text is None:
+        return None
+    if args.walk_policy is not None:
+        raise ValueError("--command is for one policy that walks and dodges: give it no --walk-policy")
+    if text == "goto":
+        return goto_commands
+    try:
+        vx, vy, wz = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--command {text!r}: expected goto or VX,VY,WZ (m/s, m/s, rad/s)") from None
+    return constant_command(vx, vy, wz)
 
 
 def _check_camera_flags(args) -> None:
