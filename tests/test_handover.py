@@ -249,3 +249,25 @@ def test_wandering_handover_worlds_walk_on_random_commands_until_the_throw(walk_
     assert fired.any()
     st = env._state()
     assert torch.allclose(env.home_xy[fired], st["pelvis_pos_w"][fired, :2], atol=1e-5)
+
+
+def test_on_the_estimate_the_deployment_regime_hands_over_when_the_robot_sees_the_throw():
+    """``--ball-source estimator``: the switch decides from the head camera's estimate, as the
+    robot's would: the walk policy keeps the robot after the launch until the estimate is a live
+    track (at least ``min_frames`` frames), then the dodge policy takes over at once."""
+    from pacman_rl.config import EstimatorCfg
+    from pacman_rl.eval.deployment import run_deployment_regime
+    from pacman_rl.eval.trials import PolicyAdapter
+
+    log = []
+    result = run_deployment_regime(PolicyAdapter("policies/link_cbf_state/export", ball_source="estimator"),
+                                   PolicyAdapter("results/walk_cpu/export", "none"), worlds=1, rounds=2,
+                                   device="cpu", log=log, walk_max_steps=25)
+    assert result.n == 2
+    live, weight = [e[0] for e in log], [e[4] for e in log]
+    launches = [i for i in range(1, len(live)) if live[i] and not live[i - 1]]
+    assert len(launches) == 2
+    for k in launches:
+        took = next(j for j in range(k, len(weight)) if weight[j] >= 1.0)
+        assert took - k >= EstimatorCfg().min_frames - 1  # not before the estimate has a track
+        assert weight[k - 1] == 0.0  # the walk policy until then

@@ -60,13 +60,16 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     a zero command for that 1 s and the dodge policy takes over at the throw's step, no blend;
     ``station``: the dodge policy takes over at the station (0.5 s blend) and stands for that 1 s.
     A hit does not end the episode; a fall respawns the robot at its station, and the throw after
-    it is a ``respawn`` throw (as is each world's first), the others ``handover`` throws. Trial
+    it is a ``respawn`` throw (as is each world's first), the others ``handover`` throws. On the
+    estimator's ball (``dodge.ball_source`` ``estimator``) the switch decides from the estimate, as
+    the robot's would: a throw is live while ``switch.live_track`` of the head camera's estimate
+    says so (the walk policy keeps the robot until then), else the trial window is. Trial
     outcomes per throw; falls outside trials counted apart (``recovery_falls``). ``log``: where
     given, one ``(ball_live, pos_xy, yaw, mode, acted)`` tuple of world 0 is appended per step: the
     switch's inputs and output, and the dodge policy's weight in the executed action. ``overrides``
     (``key=value``) on the benchmark's env config."""
     from pacman_rl.envs.dodge import DodgeEnv
-    from pacman_rl.switch import DODGE, PASSED_S, WALK, ModeSwitch
+    from pacman_rl.switch import DODGE, PASSED_S, WALK, ModeSwitch, live_track
 
     cfg = eval_config(dodge, worlds, device, seed, overrides)
     cfg.env.throws.standing_fraction = 1.0  # no timer throws: the protocol fires them
@@ -93,7 +96,19 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
     rows = torch.arange(n, device=dev)
     obs = env.get_observations()["actor"]
     st = env._state()
-    switch.update(phase == TRIAL, st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw)
+    on_estimate = dodge.ball_source == "estimator"
+
+    def ball_live() -> torch.Tensor:
+        """(N,) what the switch sees as a live throw: the trial window, or on the estimator's ball
+        the estimate's live track (``switch.live_track``, the tracker's thresholds)."""
+        if not on_estimate:
+            return phase == TRIAL
+        est, tc = env.ball_source.estimate, cfg.env.tracker
+        camera = env.sim.cam_xpos[:, env.sim.index.camera]
+        return live_track(est.pos_w, est.vel_w, est.valid, camera, tc.min_closing_speed, tc.min_height,
+                          cfg.env.estimator.floor_height)
+
+    switch.update(ball_live(), st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw)
     max_steps = rounds * (walk_max_steps + SETTLE_DEPLOY_STEPS + TRIAL_STEPS + 30) + 10
     progress = Progress("deployment regime", n * rounds)
     for _ in range(max_steps):
@@ -142,7 +157,7 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
         # ``throw`` the step a throw is fired is the dodge policy's first
         switch.teleported(done, pos)
         switch.restart(done)  # respawned at the station: under the policy that holds it
-        switch.update(phase == TRIAL, pos, st["yaw"], home_xy, home_yaw)
+        switch.update(ball_live(), pos, st["yaw"], home_xy, home_yaw)
         if throw:  # out of walking time, or respawned: the hold at the station begins regardless
             switch.arrived |= (phase == SETTLE) & (switch.mode == WALK)
         else:
