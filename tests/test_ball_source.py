@@ -207,7 +207,7 @@ def test_the_state_cell_fine_tuned_on_the_estimate_is_its_own_grid_row(tmp_path,
                                                                        dim, 0)))
     ran = []
 
-    def fake_reset_regime(policy, throws, device, num_envs, seed, on_step=None):
+    def fake_reset_regime(policy, throws, device, num_envs, seed, on_step=None, overrides=()):
         env = eval_config(policy, len(throws), device, seed).env
         ran.append((env.perception, env.barrier, env.ball_source, env.gimbal_aim))
         k = len(ran)  # a different outcome per entry, so that each lands in its own table cell

@@ -161,7 +161,7 @@ def test_loop_and_benchmark_switch_the_same_way_on_the_same_states(exports, hand
                       handover=handover)
     for _ in range(n):
         loop.step()
-    assert loop.stats.modes == expect and loop.stats.blend == pytest.approx(weights)
+    assert loop.stats.modes == expect and loop.stats.blend == pytest.approx(weights, abs=1e-6)  # numpy: float64
     first_walk = expect.index("walk", 11)
     assert first_walk == 50 + 25 - 1  # 0.5 s after the ball stopped being live
     if handover == "station":

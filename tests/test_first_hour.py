@@ -183,9 +183,10 @@ def test_bad_files_and_numbers_are_one_line_errors(exported, tmp_path):
     _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r2"), "--resume",
                          str(exported / "camera" / "latest.pt"), "--set", "device=cpu", "env.num_envs=2", *TINY),
                     "was trained with perception 'fixed_camera', this config has 'state'")
-    for n in ("0", "-5"):
-        proc = _cli("eval", "--policy", "statue", "--throws", n)
-        assert proc.returncode == 2 and f"argument --throws: must be ≥ 1, got {n}" in proc.stderr
+    proc = _cli("eval", "--policy", "statue", "--throws", "-5")
+    assert proc.returncode == 2 and "argument --throws: must be ≥ 0, got -5" in proc.stderr
+    proc = _cli("eval", "--policy", "statue", "--throws", "0")  # 0: only a walk policy's walking regime
+    assert proc.returncode == 2 and "--throws 0 is for the walking regime of a walk policy alone" in proc.stderr
 
 
 def test_resume_errors_name_their_source(exported, tmp_path):
@@ -211,7 +212,10 @@ def test_resume_errors_name_their_source(exported, tmp_path):
 
 def test_quiet_by_default_and_the_module_lists_its_commands():
     proc = _cli("eval", "--policy", "statue", "--throws", "1", "--device", "cpu")
-    assert proc.returncode == 0 and proc.stdout.strip().startswith("success")
+    lines = proc.stdout.strip().splitlines()
+    # the result line, after progress lines only (one comes every 10 s of a slow run)
+    assert proc.returncode == 0 and lines[-1].startswith("success") and all(
+        line.lstrip().startswith("reset regime:") for line in lines[:-1]), proc.stdout
     assert "Warp" not in proc.stderr and "git" not in proc.stderr.lower(), proc.stderr
     helped = _cli("--help")
     assert helped.returncode == 0 and all(w in helped.stdout for w in ("train", "eval", "play"))
