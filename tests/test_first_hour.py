@@ -16,7 +16,7 @@ import tomllib
 import pytest
 import torch
 
-from pacman_rl import PROJECT_ROOT
+from pacman_rl import PROJECT_ROOT, cli
 from pacman_rl.config import ConfigError, load_config
 from pacman_rl.envs.dodge import DodgeEnv
 from pacman_rl.rl.train import CPU_WORLDS, train
@@ -151,6 +151,22 @@ def _cli(*args):
                           cwd=PROJECT_ROOT, timeout=600)
 
 
+def _cli_here(capsys, *args):
+    """``python -m pacman_rl ARGS`` in this process (the imports already paid: a fresh interpreter
+    costs several seconds of them): its exit code and output, as ``_cli`` gives them."""
+    import types
+
+    entry = {"train": cli.train_main, "eval": cli.eval_main, "play": cli.play_main}[args[0]]
+    capsys.readouterr()
+    try:
+        entry(list(args[1:]))
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    out = capsys.readouterr()
+    return types.SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """A state cell and a camera cell, one tiny iteration each."""
@@ -169,43 +185,50 @@ def _one_line_error(proc, *words):
         assert w in lines[0], lines[0]
 
 
-def test_bad_files_and_numbers_are_one_line_errors(exported, tmp_path):
+def test_bad_files_and_numbers_are_one_line_errors(exported, tmp_path, capsys):
+    def here(*args):
+        return _cli_here(capsys, *args)
+
     broken = tmp_path / "broken"
     shutil.copytree(exported / "state" / "export", broken)
     data = (broken / "policy.pt").read_bytes()
     (broken / "policy.pt").write_bytes(data[: len(data) // 2])
-    _one_line_error(_cli("eval", "--policy", str(broken), "--throws", "2", "--device", "cpu"),
+    _one_line_error(here("eval", "--policy", str(broken), "--throws", "2", "--device", "cpu"),
                     "cannot load policy", "truncated")
     half = tmp_path / "latest.pt"
     half.write_bytes((exported / "state" / "latest.pt").read_bytes()[:1000])
-    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r1"), "--resume",
+    _one_line_error(here("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r1"), "--resume",
                          str(half), "--set", "device=cpu", "env.num_envs=2", *TINY), "cannot read checkpoint")
-    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r2"), "--resume",
+    _one_line_error(here("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "r2"), "--resume",
                          str(exported / "camera" / "latest.pt"), "--set", "device=cpu", "env.num_envs=2", *TINY),
                     "was trained with perception 'fixed_camera', this config has 'state'")
-    proc = _cli("eval", "--policy", "statue", "--throws", "-5")
+    proc = here("eval", "--policy", "statue", "--throws", "-5")
     assert proc.returncode == 2 and "argument --throws: must be ≥ 0, got -5" in proc.stderr
-    proc = _cli("eval", "--policy", "statue", "--throws", "0")  # 0: only a walk policy's walking regime
+    proc = here("eval", "--policy", "statue", "--throws", "0")  # 0: only a walk policy's walking regime
     assert proc.returncode == 2 and "--throws 0 is for the walking regime of a walk policy alone" in proc.stderr
 
 
-def test_resume_errors_name_their_source(exported, tmp_path):
+def test_resume_errors_name_their_source(exported, tmp_path, capsys):
     """An export given to --resume, a checkpoint of another cell (same shapes) or learner, and a
     budget already spent: one line each, exit 2, nothing written."""
+
+    def here(*args):
+        return _cli_here(capsys, *args)
+
     base = ["--set", "device=cpu", "env.num_envs=2", *TINY]
     state = exported / "state"
-    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "a"), "--resume",
+    _one_line_error(here("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "a"), "--resume",
                          str(state / "export" / "policy.pt"), *base),
                     "is an exported policy (TorchScript), not a training checkpoint")
-    _one_line_error(_cli("train", "--config", "none_state.yaml", "--run-dir", str(tmp_path / "b"), "--resume",
+    _one_line_error(here("train", "--config", "none_state.yaml", "--run-dir", str(tmp_path / "b"), "--resume",
                          str(state / "latest.pt"), *base),
                     "was trained with barrier 'link_cbf', this config has 'none'")
-    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "c"), "--resume",
+    _one_line_error(here("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "c"), "--resume",
                          str(state / "resume.pt"), *base, "train.algorithm=sac"),
                     "was trained with learner 'ppo', this config has 'sac'")
-    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "d"), "--resume",
+    _one_line_error(here("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "d"), "--resume",
                          str(state / "latest.pt"), *base), "nothing to train: the checkpoint has 1 iterations done")
-    _one_line_error(_cli("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "e"),
+    _one_line_error(here("train", "--config", "link_cbf_state.yaml", "--run-dir", str(tmp_path / "e"),
                          *base, "train.max_iterations=0"), "--set train.max_iterations=0", "must be ≥ 1")
     assert not any((tmp_path / d).exists() for d in "abcde")
 
