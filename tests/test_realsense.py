@@ -562,3 +562,67 @@ def test_the_camera_thread_never_blocks_a_step_and_gives_the_newest_frame(scene)
         head()
     head.close()
     assert not head.thread.is_alive()
+
+
+@needs_rs
+def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
+    """A fixed-camera policy with the walk policy, the head camera a software D435i fed each step
+    with the simulated robot's own view of the scene (mount ``d435i_trained_pose``): the switch,
+    deciding from the robot's own eyes (the estimator on the reprojected frame), hands over within
+    each throw's flight and takes the robot back after it. Long (about 40 s on an idle core): each of
+    its 250 steps ray-casts the D435i's two 424 × 240 images of the scene and runs the whole camera
+    path through the SDK."""
+    import mujoco
+
+    from pacman_rl.contract import load_policy
+    from pacman_rl.deploy.loop import DeployLoop
+    from pacman_rl.deploy.mujoco_backend import MujocoBackend, mount_views
+    from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
+    from pacman_rl.deploy.reprojection import MOUNTS
+    from pacman_rl.deploy.unitree import G1LowLevel
+    from pacman_rl.envs.launcher import seeded_throws
+    from pacman_rl.robot import g1
+    from pacman_rl.sim.scene import BALL_GROUP, ROBOT_COLLISION_GROUP
+
+    policy, walk = "policies/link_cbf_fixedcam/export", "policies/walk/export"
+    meta = load_policy(policy)[1]
+    sim = MujocoBackend()
+    mount = MOUNTS["d435i_trained_pose"]
+    depth_pin, color_pin = D435I_424
+    device = SoftwareD435(depth_pin, color_pin)
+    torso = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
+    groups = np.zeros(6, dtype=np.uint8)
+    groups[[0, BALL_GROUP, ROBOT_COLLISION_GROUP]] = 1
+
+    def feed():  # what the camera sees now, stamped now
+        depth, rgb = mount_views(sim.model, sim.data, torso, mount, device.depth_intrinsics, device.color_intrinsics,
+                                 device.depth_to_color, groups)
+        device.push(depth, rgb, time.time() * 1e3)
+
+    class Fed(G1LowLevel):
+        def send_targets(self, q_target):
+            super().send_targets(q_target)
+            feed()
+
+    source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device, clock=lambda: float(sim.data.time))
+    for _ in range(2):  # streaming: the first frames come through the SDK's threads
+        feed()
+    time.sleep(0.05)
+    head = HeadCamera(source, meta["depth"], mount)
+    backend = Fed(meta, dry_run=True, sim=sim, camera=head)
+    loop = DeployLoop(policy, backend, walk, realtime=False)
+    throws, times = seeded_throws(2, 1), [1.0, 3.0]
+    pending, fired, modes = list(enumerate(times)), [], []
+    for step in range(250):
+        while pending and sim.read_state().stamp >= pending[0][1] - 1e-9:
+            k, _ = pending.pop(0)
+            sim.throw(throws, k)
+            fired.append(step)
+        loop.step()
+        modes.append(loop.mode)
+    loop.shutdown()
+    for k, at in enumerate(fired):
+        window = modes[at : at + 31]
+        assert modes[at - 1] == "walk" and "dodge" in window, (k, modes[at - 5 : at + 31])
+        end = fired[k + 1] if k + 1 < len(fired) else len(modes)
+        assert "walk" in modes[at + window.index("dodge") : end], k  # taken back before the next throw
