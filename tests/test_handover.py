@@ -187,6 +187,18 @@ def test_a_throw_after_a_recovery_fall_is_a_respawn_throw_and_the_handover_figur
     assert "| hand-over 1/1 = 100.0% [20.7, 100.0] (UP 0/0 DOWN 1/1)" in line and "| respawn 2/2" in line
     assert "| recovery falls 1" in line
     assert result.record()["split"]["handover"] == {"successes": 1, "throws": 1}
+    # on the true ball the switch hands over at the launch: the dodge policy acts from each trial's first step
+    assert result.extra["takeover_steps"] == [0, 0, 0] and "taken over" not in line
+
+
+def test_the_summary_gives_the_takeover_delay_where_the_switch_waits_for_the_estimate():
+    from pacman_rl.eval.trials import Result
+
+    steps = [0, 4, 6, 10, -1, 3]
+    result = Result("p", "deployment", [False] * 6, [False] * 6, {"takeover_steps": steps, "dt": 0.02},
+                    up=[True, True, False, False, True, False], starts=["respawn"] + ["handover"] * 5)
+    # hand-over throws: 4, 6, 10, never, 3 -> taken 3, 4, 6, 10 (median the upper middle: 6 -> 120 ms)
+    assert result.summary().endswith("| taken over after 120 ms median, 200 ms p90 (UP 80, DOWN 120), never 1")
 
 
 @pytest.fixture(scope="module")

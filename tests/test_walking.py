@@ -17,6 +17,7 @@ from pacman_rl.eval.walking import (
     walking_plan,
     walking_record,
 )
+from pacman_rl.rotations import rotate_inverse
 
 DT = 0.02
 
@@ -99,6 +100,20 @@ def test_walking_worlds_track_outside_trials_and_dodge_inside_them():
     assert (tracking[[0, 2]] == 0).all() and (tracking[[1, 3]] > 0).all()
     core = terms["distance_to_core"](s)
     assert (core[[0, 2]] > 0).all() and (core[[1, 3]] == 0).all()
+    # the learning curve's tracking error: the walking worlds outside their trials, |v - command|
+    from pacman_rl.rl.console import learning_curve_values
+
+    command = env.commands.clone()
+    _, _, _, extras = env.step(torch.zeros(4, env.num_actions))
+    st = env._state()
+    vel = torch.cat([rotate_inverse(st["quat"], st["base_lin_vel_w"])[:, :2], st["base_ang_vel_b"][:, 2:]], -1)
+    expected = (vel - command).abs()[[1, 3]].mean(0)
+    log = dict(extras["log"])
+    assert float(log["curve/walk_steps"]) == 2
+    rates = learning_curve_values([log])
+    got = [rates[f"walking/tracking_error_{a}"] for a in ("vx", "vy", "wz")]
+    assert torch.allclose(torch.tensor(got), expected, atol=1e-5), (got, expected)
+    assert expected[0] > 0.05 or expected[2] > 0.05  # a frozen robot does not track a moving command
     assert load_config("link_cbf_state_walking.yaml").env.walking.fraction > 0
 
 

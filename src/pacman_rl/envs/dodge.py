@@ -47,7 +47,8 @@ TRIAL_STEPS = 120
 """Control steps from a launch in which a hit or a fall fails the throw (2.4 s, SPEC §4); the
 benchmark's trial window and the training's learning-curve bookkeeping alike."""
 CURVE_COUNTS = ("curve/resolved", "curve/survived", "curve/hits", "curve/falls", "curve/throw_steps",
-                "curve/clearance_sum", "curve/barrier_sum")
+                "curve/clearance_sum", "curve/barrier_sum", "curve/walk_steps", "curve/walk_vx_err",
+                "curve/walk_vy_err", "curve/walk_wz_err")
 """Per-step sums in ``extras["log"]`` that ``pacman-train`` turns into per-iteration rates."""
 
 
@@ -380,7 +381,7 @@ class DodgeEnv(VecEnv):
 
         # ball writes: launches and parked balls (flight ended), then auto-reset
         done = terminated | time_out
-        curve = self._trials(hit, fall & ~nan, fire & ~done, done, live)
+        curve = self._trials(hit, fall & ~nan, fire & ~done, done, live, st)
         self._write_ball(fire & ~done, pos_w, vel_w, radius, park & ~done)
         extras = {"time_outs": time_out & ~terminated, "log": self._log(hit, fall, fire, nan, done, curve)}
         if self.walk_policies:
@@ -492,10 +493,13 @@ class DodgeEnv(VecEnv):
         self.random_command.copy_(torch.where(new.unsqueeze(-1), cmd, self.random_command))
         self._random_command_timer.copy_(torch.where(new, hold, self._random_command_timer))
 
-    def _trials(self, hit, fall, fire, done, live) -> dict[str, torch.Tensor]:
+    def _trials(self, hit, fall, fire, done, live, st) -> dict[str, torch.Tensor]:
         """Learning-curve bookkeeping: each throw's trial runs from its launch until a hit, a fall or
         ``TRIAL_STEPS`` control steps (survived); one still open when the next throw comes is
-        survived too, one cut by a time-out is dropped. Returns this step's per-world counts."""
+        survived too, one cut by a time-out is dropped. And the walking worlds' (``env.walking``)
+        command-tracking error outside their trial windows, per axis (vx, vy in the body frame,
+        ωz), as the walking regime measures it (which also leaves out the
+        settling steps after a command change). Returns this step's per-world counts."""
         open_ = self.trial_open
         steps = self.trial_steps + open_.long()
         hits = open_ & hit
@@ -505,9 +509,13 @@ class DodgeEnv(VecEnv):
         self.trial_open.copy_((open_ & ~resolved & ~done) | fire)
         self.trial_steps.copy_(torch.where(fire, torch.zeros_like(steps), steps))
         lc = self.link_cbf
+        walking = self.walking_world & ~open_ & ~done  # the command held over this step, outside a trial
+        vel = torch.cat([rotate_inverse(st["quat"], st["base_lin_vel_w"])[:, :2], st["base_ang_vel_b"][:, 2:]], -1)
+        err = torch.where(walking.unsqueeze(-1), (vel - self.commands).abs(), 0.0)
         return {"curve/resolved": resolved, "curve/survived": survived, "curve/hits": hits, "curve/falls": falls,
                 "curve/throw_steps": live, "curve/clearance_sum": torch.where(live, lc.h.min(dim=-1).values, 0.0),
-                "curve/barrier_sum": torch.where(live, lc.r_clear, 0.0)}
+                "curve/barrier_sum": torch.where(live, lc.r_clear, 0.0), "curve/walk_steps": walking,
+                "curve/walk_vx_err": err[:, 0], "curve/walk_vy_err": err[:, 1], "curve/walk_wz_err": err[:, 2]}
 
     def _threat(self, st: dict, in_flight: torch.Tensor, sensing_range: float = math.inf):
         """Link points (N, P, 3) ×2 and the barrier gate (N,) for the current state."""

@@ -117,6 +117,7 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
         progress(int(trials.done.sum()), " throws")
         env.commands.copy_(switch.command(st["pelvis_pos_w"][:, :2], st["yaw"], home_xy, home_yaw))
         actions = switch.mix(dodge(obs), walk(obs[:, :walk_dim]))
+        trials.acting(switch.weight > 0)
         if log is not None:
             log.append((bool(phase[0] == TRIAL), st["pelvis_pos_w"][0, :2].tolist(), float(st["yaw"][0]),
                         int(switch.mode[0]), float(switch.weight[0])))
@@ -162,5 +163,5 @@ def run_deployment_regime(dodge: PolicyAdapter, walk: PolicyAdapter, worlds: int
             switch.arrived |= (phase == SETTLE) & (switch.mode == WALK)
         else:
             switch.force((switch.mode == WALK) & (walked >= walk_max_steps), DODGE)  # at most 5 s of walking
-    return trials.result(dodge.spec, "deployment",
-                         extra={"recovery_falls": int(recovery_falls.sum()), "handover": handover})
+    return trials.result(dodge.spec, "deployment", takeover=True,
+                         extra={"recovery_falls": int(recovery_falls.sum()), "handover": handover, "dt": env.dt})

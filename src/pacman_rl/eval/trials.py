@@ -126,12 +126,35 @@ class Result:
             line += f" | UP {parts['UP'][0]}/{parts['UP'][1]} DOWN {parts['DOWN'][0]}/{parts['DOWN'][1]}"
         if "recovery_falls" in self.extra:
             line += f" | recovery falls {self.extra['recovery_falls']}"
+        line += self._takeover_line()
         if "tracking_mae" in self.extra:  # the walking regime
             e = self.extra["tracking_mae"]
             line += (f" | falls outside the trials {self.extra['walk_falls']} ({self.extra['worlds']} worlds × "
                      f"{self.extra['seconds']:g} s) | tracking error vx {e['vx']:.3f} m/s vy {e['vy']:.3f} m/s "
                      f"ωz {e['wz']:.3f} rad/s")
         return line
+
+    def _takeover_line(self) -> str:
+        """Where the dodge policy did not take over at the launch on every hand-over throw (the
+        switch deciding from the estimator's ball): its hand-over delay, median and 90th
+        percentile in ms (UP / DOWN medians), and the throws it never took."""
+        steps = self.extra.get("takeover_steps")
+        if not steps or self.starts is None:
+            return ""
+        kinds = [i for i, s in enumerate(self.starts) if s == "handover"]
+        if all(steps[i] == 0 for i in kinds):
+            return ""
+        ms = 1000.0 * self.extra.get("dt", 0.02)
+
+        def median(rows: list[int], q: float = 0.5) -> str:
+            taken = sorted(steps[i] for i in rows if steps[i] >= 0)
+            return f"{ms * taken[min(int(q * len(taken)), len(taken) - 1)]:.0f}" if taken else "-"
+
+        up = [i for i in kinds if self.up and self.up[i]]
+        down = [i for i in kinds if self.up and not self.up[i]]
+        never = sum(steps[i] < 0 for i in kinds)
+        return (f" | taken over after {median(kinds)} ms median, {median(kinds, 0.9)} ms p90 "
+                f"(UP {median(up)}, DOWN {median(down)}), never {never}")
 
     def record(self) -> dict:
         """The per-throw lists and their split, for ``result.json``."""
@@ -235,6 +258,9 @@ class TrialLog:
         """(N,) a trial is running."""
         self.steps = torch.zeros(n, dtype=torch.long, device=device)
         """(N,) control steps since the running trial's launch."""
+        self.taken = torch.full((n, rounds), -1, dtype=torch.long, device=device)
+        """(N, rounds) the step of each trial (0: the launch's first) at which the dodge policy
+        first acted (``acting``); -1 where it never did (or no regime told)."""
         self._rows = torch.arange(n, device=device)
 
     def _k(self) -> torch.Tensor:
@@ -249,6 +275,13 @@ class TrialLog:
         self.start[self._rows, k] = torch.where(mask, code, self.start[self._rows, k])
         self.open |= mask
         self.steps.masked_fill_(mask, 0)
+
+    def acting(self, dodge: torch.Tensor) -> None:
+        """Before a control step: ``dodge`` (N,) where the dodge policy has a part in its action.
+        Latches the step of each running trial at which it first does (``taken``)."""
+        k = self._k()
+        first = self.open & dodge & (self.taken[self._rows, k] < 0)
+        self.taken[self._rows, k] = torch.where(first, self.steps, self.taken[self._rows, k])
 
     def step(self, hit: torch.Tensor, fall: torch.Tensor) -> torch.Tensor:
         """Latch this control step's ``hit`` and ``fall`` (N,) into the running trials; returns (N,)
@@ -267,9 +300,13 @@ class TrialLog:
         """(N,) every throw of the world has had its trial."""
         return self.done >= self.rounds
 
-    def result(self, policy: str, regime: str, extra: dict | None = None) -> Result:
-        """World-major per-throw outcomes (a fall that came with a hit counts as the hit)."""
+    def result(self, policy: str, regime: str, extra: dict | None = None, takeover: bool = False) -> Result:
+        """World-major per-throw outcomes (a fall that came with a hit counts as the hit);
+        ``takeover``: the regime told ``acting``, and ``extra`` gets ``takeover_steps`` per throw."""
+        extra = dict(extra or {})
+        if takeover:
+            extra["takeover_steps"] = self.taken.flatten().cpu().tolist()
         return Result(policy, regime, self.hit.flatten().cpu().tolist(),
-                      (self.fall & ~self.hit).flatten().cpu().tolist(), extra or {},
+                      (self.fall & ~self.hit).flatten().cpu().tolist(), extra,
                       up=self.up.flatten().cpu().tolist(),
                       starts=[START_KINDS[i] for i in self.start.flatten().cpu().tolist()])

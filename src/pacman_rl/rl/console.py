@@ -35,11 +35,15 @@ CURVE_RATES = {
     "dodge/throw_fall_rate": ("curve/falls", "curve/resolved"),
     "barrier/clearance_during_throws": ("curve/clearance_sum", "curve/throw_steps"),
     "barrier/link_cbf_during_throws": ("curve/barrier_sum", "curve/throw_steps"),
+    "walking/tracking_error_vx": ("curve/walk_vx_err", "curve/walk_steps"),
+    "walking/tracking_error_vy": ("curve/walk_vy_err", "curve/walk_steps"),
+    "walking/tracking_error_wz": ("curve/walk_wz_err", "curve/walk_steps"),
 }
 """Per-iteration learning-curve values: ratio of two per-step sums the env logs (``CURVE_COUNTS``)
 over the iteration. Over the throws resolved in the iteration (hit, fall, or survived the trial
 window): the dodge success, hit and fall rates; over the steps with a live ball: the mean minimum
-link clearance (m) and the mean Link-CBF value."""
+link clearance (m) and the mean Link-CBF value; over the walking worlds' steps outside their trials
+(``env.walking``, else NaN): the mean absolute command-tracking error of vx, vy (m/s) and ωz (rad/s)."""
 CURVE_FIELDS = ("iteration", "env_steps", "train_seconds", "wall_seconds", "throws_resolved",
                 *(k.split("/")[1] for k in CURVE_RATES), "mean_reward", "mean_episode_length", "style_share",
                 "behavior_loss", "collect_seconds", "learn_seconds")
