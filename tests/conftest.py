@@ -29,6 +29,26 @@ def index(model):
     return SceneIndex.from_model(model)
 
 
+def run_cli(capsys, *args):
+    """``python -m pacman_rl ARGS`` in this process (the imports already paid: a fresh interpreter
+    costs several seconds of them): a namespace with its exit code (``returncode``) and its output
+    (``stdout``, ``stderr``), as ``subprocess.run(..., capture_output=True, text=True)`` gives them.
+    For what a command decides and prints; start-up and signals need a process of their own."""
+    import types
+
+    from pacman_rl import cli
+
+    entry = {"train": cli.train_main, "eval": cli.eval_main, "play": cli.play_main}[args[0]]
+    capsys.readouterr()
+    try:
+        entry([str(a) for a in args[1:]])
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    out = capsys.readouterr()
+    return types.SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+
 class LinearPolicy(torch.nn.Module):
     """A scriptable stand-in policy for deploy tests: tanh of a fixed random (seed 0) linear map
     of the observation, ``scale`` times a standard normal, to the 29 actions."""

@@ -4,11 +4,9 @@ supersampled, noisy masked depth feeds the state oracle and the +filter; result 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import torch
-from conftest import cpu_config
+from conftest import cpu_config, run_cli
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.envs import barriers as B
@@ -99,7 +97,7 @@ def test_input_noise_is_the_training_noise_on_its_own_stream():
     assert diff > 0.05
 
 
-def test_pacman_eval_records_the_ball_source(tmp_path):
+def test_pacman_eval_records_the_ball_source(tmp_path, capsys):
     """``evaluate(..., ball_source=...)``: the result file names the source; a camera policy without
     the filter refuses the estimator in one line (exit 2 through the CLI)."""
     res = evaluate("zero", throws_n=2, seed=3, device="cpu", out=str(tmp_path / "est"), barrier_filter=True,
@@ -107,10 +105,8 @@ def test_pacman_eval_records_the_ball_source(tmp_path):
     saved = json.loads((tmp_path / "est" / "result.json").read_text())
     assert saved["ball_source"] == "estimator" and saved["barrier_filter"] and saved["summary"] == res.summary()
     assert (tmp_path / "est.rrd").stat().st_size > 0
-    proc = subprocess.run([sys.executable, "-m", "pacman_rl", "eval", "--policy", "zero",
-                           "--perception", "fixed_camera",
-                           "--ball-source", "estimator", "--throws", "1", "--device", "cpu"],
-                          capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
+    proc = run_cli(capsys, "eval", "--policy", "zero", "--perception", "fixed_camera", "--ball-source", "estimator",
+                   "--throws", "1", "--device", "cpu")
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
     assert "--ball-source estimator feeds a state-oracle policy's ball terms and the +filter" in proc.stderr
 

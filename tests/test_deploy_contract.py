@@ -12,6 +12,7 @@ import types
 import numpy as np
 import pytest
 import torch
+from conftest import run_cli
 
 from pacman_rl import PROJECT_ROOT
 from pacman_rl.deploy.backend import BALL_STATE, BASE_POSE, ROBOT_STATE, BallState, RobotBackend, RobotState
@@ -66,12 +67,10 @@ def g1_dry_meta(exports):
     return json.loads((exports["link_cbf_fixedcam"] / "policy.json").read_text())
 
 
-def _play(*args):
-    return subprocess.run([sys.executable, "-m", "pacman_rl", "play", *args], capture_output=True, text=True,
-                          cwd=PROJECT_ROOT, timeout=600)
+def test_pacman_play_dry_run_on_the_g1(exports, capsys):
+    def _play(*args):
+        return run_cli(capsys, "play", *args)
 
-
-def test_pacman_play_dry_run_on_the_g1(exports):
     ok = _play("--policy", str(exports["link_cbf_fixedcam"]), "--walk-policy", str(exports["walk"]), "--backend",
                "unitree", "--dry-run", "--seconds", "3", "--throws", "1", "--no-realtime")
     assert ok.returncode == 0, ok.stderr[-2000:]

@@ -6,15 +6,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import LinearPolicy
+from conftest import LinearPolicy, run_cli
 
-from pacman_rl import PROJECT_ROOT
 from pacman_rl.config import load_config
 from pacman_rl.contract import actor_layout, policy_metadata
 from pacman_rl.deploy.ball_source import CameraPose
@@ -100,14 +97,12 @@ def test_state_policy_on_the_mujoco_robot_reads_the_estimate(state_export):
     assert len(errors) > 10 and rms < 0.05
 
 
-def test_pacman_play_dry_run_on_the_g1_with_the_estimator(state_export):
+def test_pacman_play_dry_run_on_the_g1_with_the_estimator(state_export, capsys):
     """``pacman-play --backend unitree --dry-run`` runs a state export with --ball-source estimator
     (the simulated G1's head camera through the estimator); without it the one-line refusal stays."""
     def play(*extra):
-        return subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(state_export),
-                               "--backend", "unitree", "--dry-run", "--seconds", "2", "--throws", "1",
-                               "--no-realtime", *extra], capture_output=True, text=True, cwd=PROJECT_ROOT,
-                              timeout=600)
+        return run_cli(capsys, "play", "--policy", state_export, "--backend", "unitree", "--dry-run", "--seconds", "2",
+                       "--throws", "1", "--no-realtime", *extra)
 
     ok = play("--ball-source", "estimator")
     assert ok.returncode == 0, ok.stderr[-2000:]
@@ -118,7 +113,7 @@ def test_pacman_play_dry_run_on_the_g1_with_the_estimator(state_export):
     assert "Traceback" not in refused.stderr
 
 
-def test_bad_input_is_one_line(state_export, tmp_path):
+def test_bad_input_is_one_line(state_export, tmp_path, capsys):
     """No camera, a camera without a mask, a mask of the wrong size, a camera policy given the
     estimator: one ``ValueError`` line each; through ``pacman-play``: exit 2, no traceback."""
     meta = json.loads((state_export / "policy.json").read_text())
@@ -137,8 +132,7 @@ def test_bad_input_is_one_line(state_export, tmp_path):
     camera_policy = _export(tmp_path / "cam", "fixed_camera")
     with pytest.raises(ValueError, match=r"^--ball-source estimator feeds a state-oracle policy's ball terms"):
         DeployLoop(camera_policy, MujocoBackend(), ball_source="estimator")
-    proc = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(camera_policy), "--seconds", "1",
-                           "--ball-source", "estimator"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
+    proc = run_cli(capsys, "play", "--policy", camera_policy, "--seconds", "1", "--ball-source", "estimator")
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
 
 
@@ -186,7 +180,7 @@ def test_the_robots_filter_is_the_benchmarks_projection():
     assert acted > 5
 
 
-def test_filter_on_the_deploy_loop_with_the_estimate(state_export, tmp_path):
+def test_filter_on_the_deploy_loop_with_the_estimate(state_export, tmp_path, capsys):
     """``--filter --ball-source estimator`` on the MuJoCo robot: the sent targets are the projection
     of the policy's (it acts while the ball comes), a camera policy may use it too; on the G1 dry
     run it runs, and without a ball source the +filter is refused in one line."""
@@ -204,10 +198,8 @@ def test_filter_on_the_deploy_loop_with_the_estimate(state_export, tmp_path):
     with pytest.raises(ValueError,
                        match=r"^the \+filter needs a ball-state source on the G1: use --ball-source estimator"):
         DeployLoop(cam, backend, barrier_filter=True)
-    ok = subprocess.run([sys.executable, "-m", "pacman_rl", "play", "--policy", str(state_export),
-                         "--backend", "unitree",
-                         "--dry-run", "--seconds", "2", "--throws", "1", "--no-realtime", "--ball-source", "estimator",
-                         "--filter"], capture_output=True, text=True, cwd=PROJECT_ROOT, timeout=600)
+    ok = run_cli(capsys, "play", "--policy", state_export, "--backend", "unitree", "--dry-run", "--seconds", "2",
+                 "--throws", "1", "--no-realtime", "--ball-source", "estimator", "--filter")
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert "filter acting on" in ok.stdout
 

@@ -15,6 +15,7 @@ import tomllib
 
 import pytest
 import torch
+from conftest import run_cli
 
 from pacman_rl import PROJECT_ROOT, cli
 from pacman_rl.config import ConfigError, load_config
@@ -151,22 +152,6 @@ def _cli(*args):
                           cwd=PROJECT_ROOT, timeout=600)
 
 
-def _cli_here(capsys, *args):
-    """``python -m pacman_rl ARGS`` in this process (the imports already paid: a fresh interpreter
-    costs several seconds of them): its exit code and output, as ``_cli`` gives them."""
-    import types
-
-    entry = {"train": cli.train_main, "eval": cli.eval_main, "play": cli.play_main}[args[0]]
-    capsys.readouterr()
-    try:
-        entry(list(args[1:]))
-        code = 0
-    except SystemExit as exit_:
-        code = exit_.code
-    out = capsys.readouterr()
-    return types.SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
-
-
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """A state cell and a camera cell, one tiny iteration each."""
@@ -187,7 +172,7 @@ def _one_line_error(proc, *words):
 
 def test_bad_files_and_numbers_are_one_line_errors(exported, tmp_path, capsys):
     def here(*args):
-        return _cli_here(capsys, *args)
+        return run_cli(capsys, *args)
 
     broken = tmp_path / "broken"
     shutil.copytree(exported / "state" / "export", broken)
@@ -213,7 +198,7 @@ def test_resume_errors_name_their_source(exported, tmp_path, capsys):
     budget already spent: one line each, exit 2, nothing written."""
 
     def here(*args):
-        return _cli_here(capsys, *args)
+        return run_cli(capsys, *args)
 
     base = ["--set", "device=cpu", "env.num_envs=2", *TINY]
     state = exported / "state"
@@ -401,7 +386,6 @@ def test_torch_threads_follow_the_free_cores_unless_the_user_sets_them(monkeypat
     """Torch's threads: the usable cores less those other processes keep busy, at least one; an
     OMP_NUM_THREADS the user set is left as it is (torch's one thread per core made a busy 2-core
     machine 3-5× slower per iteration, README "Measured speed")."""
-    from pacman_rl import cli
 
     assert [cli.free_cores(2, busy) for busy in (0.0, 0.6, 1.4, 1.9, 7.0)] == [2, 1, 1, 1, 1]
     assert cli.free_cores(16, 3.2) == 13
