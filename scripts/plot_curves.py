@@ -1,5 +1,6 @@
 """Learning curves of training runs: dodge success, hit and fall rate over the throws resolved in
-each iteration, against env steps and against wall-clock minutes, from ``curve.csv`` files.
+each iteration, against env steps and against wall-clock minutes, from ``curve.csv`` files; and
+where a run has walking worlds (``env.walking``), their command-tracking error against minutes.
 
     python scripts/plot_curves.py policies/link_cbf_state/curve.csv [LABEL=]OTHER/curve.csv ... --out results/x.png
 
@@ -20,6 +21,8 @@ from pacman_rl.cli import ScriptParser, positive_int, run_script
 
 COLUMNS = ("env_steps", "wall_seconds", "throws_resolved", "success_rate", "throw_hit_rate", "throw_fall_rate")
 """The columns of a ``curve.csv`` the plot reads."""
+TRACKING = ("tracking_error_vx", "tracking_error_vy", "tracking_error_wz")
+"""Optional columns: the walking worlds' mean absolute tracking error (absent in older curves)."""
 
 
 def read_curve(path: Path) -> dict[str, list[float]]:
@@ -39,7 +42,8 @@ def read_curve(path: Path) -> dict[str, list[float]]:
     if missing:
         raise ValueError(f"{path}: not a curve.csv of pacman-train (no column {', '.join(missing)})")
     try:
-        return {k: [float(r[k]) if r[k] not in ("", "nan", None) else math.nan for r in rows] for k in COLUMNS}
+        return {k: [float(r[k]) if r.get(k) not in ("", "nan", None) else math.nan for r in rows]
+                for k in (*COLUMNS, *TRACKING)}
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
 
@@ -71,12 +75,14 @@ def main(argv=None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=80, sharey=True)  # 800 x 288 px: small in the repo
+    curves = []
     for spec in args.curves:
         label, _, path = spec.rpartition("=")
-        path = Path(path)
-        label = label or path.parent.name
-        c = read_curve(path)
+        curves.append((label or Path(path).parent.name, read_curve(Path(path))))
+    tracking = any(not math.isnan(v) for _, c in curves for v in c[TRACKING[0]])
+    fig, axes = plt.subplots(1, 3 if tracking else 2, figsize=(15 if tracking else 10, 3.6), dpi=80)
+    axes[1].sharey(axes[0])
+    for label, c in curves:
         x_steps = [s / 1e6 for s in c["env_steps"]]
         x_min = [s / 60 for s in c["wall_seconds"]]
         for key, style in (("success_rate", "-"), ("throw_hit_rate", "--"), ("throw_fall_rate", ":")):
@@ -87,12 +93,23 @@ def main(argv=None) -> None:
                 line = ax.plot(x, y, style, label=f"{label}: {name}")
                 if key != "success_rate":
                     line[0].set_color(ax.lines[-2 if key == "throw_hit_rate" else -3].get_color())
+        if tracking:  # the walking worlds' tracking error, each iteration's mean over its walking steps
+            k = args.smooth or max(10, len(x_min) // 100)
+            for key, style in zip(TRACKING, ("-", "--", ":")):
+                ones = [0.0 if math.isnan(v) else 1.0 for v in c[key]]
+                axes[2].plot(x_min, smoothed(c[key], ones, k), style, label=f"{label}: {key[-2:]}")
     axes[0].set_xlabel("env steps (millions)")
     axes[1].set_xlabel("wall-clock minutes of the run")
     axes[0].set_ylabel("% of the throws resolved per iteration")
-    for ax in axes:
+    for ax in axes[:2]:
         ax.set_ylim(0, 100)
+    for ax in axes:
         ax.grid(alpha=0.3)
+    if tracking:
+        axes[2].set_xlabel("wall-clock minutes of the run")
+        axes[2].set_ylabel("tracking error (m/s; ωz rad/s)")
+        axes[2].set_ylim(bottom=0)
+        axes[2].legend(fontsize=6)
     axes[1].legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.suptitle(args.title or "learning curves (solid: dodge success, dashed: hit, dotted: fall)", fontsize=9)
     fig.tight_layout()
