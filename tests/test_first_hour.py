@@ -106,7 +106,7 @@ def test_overrides_accumulate_and_name_themselves():
         load_config("link_cbf_state.yaml", ["env.reference_init=2"])
 
 
-def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
+def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     """A real SIGINT to ``pacman-train``: it stops after the iteration, saves, and prints a command
     that, pasted as printed (no --config, no --set), continues the same run: its 8 worlds, its
     settings, up to its max_iterations."""
@@ -134,12 +134,13 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path):
     saved = torch.load(run / "latest.pt", weights_only=False)
     assert saved["iter"] + 1 == stopped and saved["counters"]["env_steps"] == stopped * 64
     assert (run / f"model_{stopped}.pt").is_file()
-    # the run directory is now taken; the printed command continues it
-    again = subprocess.run([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run)],
-                           capture_output=True, text=True, env=QUIET_ENV)
+    # the run directory is now taken; the printed command continues it (both in this process: what
+    # they decide and print is the command's, the Ctrl-C above needed a process of its own)
+    again = run_cli(capsys, "train", "--config", "link_cbf_state.yaml", "--run-dir", run)
     assert again.returncode == 2 and f"already holds a run: pass --resume {run / 'latest.pt'}" in again.stderr
     pasted = shlex.split(match.group(2))
-    done = subprocess.run([*TRAIN, *pasted[1:]], capture_output=True, text=True, env=QUIET_ENV, timeout=300)
+    assert pasted[0] == "pacman-train"
+    done = run_cli(capsys, "train", *pasted[1:])
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert f"resumed {run / 'latest.pt'}: {stopped} iterations done, {stopped * 64:,} env steps so far" in done.stdout
     assert ", 8 worlds, run directory" in done.stdout and "changed against" not in done.stdout

@@ -209,31 +209,39 @@ def test_euler_convention_matches_scipy():
         assert np.minimum(np.abs(q - ref), np.abs(q + ref)).max() < 1e-12
 
 
-def test_import_cli(clips, tmp_path):
+def _motions_cli(capsys, *args):
+    """``python -m pacman_rl.motions ARGS`` in this process: (exit code, stdout, stderr)."""
+    from pacman_rl.motions.__main__ import main
+
+    capsys.readouterr()
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_import_cli(clips, tmp_path, capsys):
     clip = clips["duck"]
     csv = _write(tmp_path / "duck.csv", np.concatenate(
         [clip.root_pos, clip.root_quat[:, [1, 2, 3, 0]], clip.joint_pos], axis=1)[::5])
     out = tmp_path / "duck_import.npz"
-    cmd = [sys.executable, "-m", "pacman_rl.motions", "import", str(csv), "--format", "xyzw", "--fps", "10",
-           "--resample", "50", "--out", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=PROJECT_ROOT)
-    assert done.returncode == 0, done.stderr
+    code, _, err = _motions_cli(capsys, "import", csv, "--format", "xyzw", "--fps", "10", "--resample", "50",
+                                "--out", out)
+    assert code == 0, err
     imported = MotionClip.load(out)
     assert imported.fps == 50.0 and imported.num_frames == 5 * (len(clip.joint_pos[::5]) - 1) + 1
 
     bad = tmp_path / "bad.csv"
     bad.write_text("0.0, 1.0, 2.0\n0.0, 1.0, 2.0\n")
-    done = subprocess.run([*cmd[:4], str(bad), "--format", "g1deg", "--out", str(tmp_path / "x.npz")],
-                          capture_output=True, text=True, cwd=PROJECT_ROOT)
-    assert done.returncode == 2
-    assert done.stderr.count("\n") == 1 and "bad.csv" in done.stderr and "35" in done.stderr
+    code, _, err = _motions_cli(capsys, "import", bad, "--format", "g1deg", "--out", tmp_path / "x.npz")
+    assert code == 2
+    assert err.count("\n") == 1 and "bad.csv" in err and "35" in err
 
 
-def test_check_cli_passes_the_reference_set():
-    done = subprocess.run([sys.executable, "-m", "pacman_rl.motions", "check"], capture_output=True, text=True,
-                          cwd=PROJECT_ROOT)
-    assert done.returncode == 0, done.stderr
-    assert all(name in done.stdout for name in KINDS)
+def test_check_cli_passes_the_reference_set(capsys, monkeypatch):
+    monkeypatch.chdir(PROJECT_ROOT)  # as the command runs from the project's root
+    code, out, err = _motions_cli(capsys, "check")
+    assert code == 0, err
+    assert all(name in out for name in KINDS)
 
 
 # ---------------------------------------------------------------------------- minimal and malformed files

@@ -350,13 +350,20 @@ def test_learning_curve_values_are_ratios_over_the_iteration():
              {"curve/resolved": torch.tensor(2.0), "curve/survived": torch.tensor(2.0), "curve/hits": torch.tensor(0.0),
               "curve/falls": torch.tensor(0.0), "curve/throw_steps": torch.tensor(0.0),
               "curve/clearance_sum": torch.tensor(0.0), "curve/barrier_sum": torch.tensor(0.0)}]
+    walking = ({"curve/walk_steps": 3.0, "curve/walk_vx_err": 0.6, "curve/walk_vy_err": 0.3, "curve/walk_wz_err": 0.9},
+               {"curve/walk_steps": 1.0, "curve/walk_vx_err": 0.2, "curve/walk_vy_err": 0.1, "curve/walk_wz_err": 0.3})
+    for step, walk in zip(steps, walking):
+        step.update({k: torch.tensor(v) for k, v in walk.items()})
     out = learning_curve_values(steps)
+    # the walking worlds' tracking error: its sums over the walking steps of the iteration
+    assert [round(out[f"walking/tracking_error_{a}"], 6) for a in ("vx", "vy", "wz")] == [0.2, 0.1, 0.3]
     assert out["dodge/success_rate"] == 0.75 and out["dodge/throw_hit_rate"] == 0.25
     assert out["dodge/throw_fall_rate"] == 0.0 and out["dodge/throws_resolved"] == 4.0
     assert out["barrier/clearance_during_throws"] == 0.5 and out["barrier/link_cbf_during_throws"] == -0.25
     assert steps[0] == {"other": 1.0} and steps[1] == {}  # raw sums are not logged as per-step means
     none = [{k: torch.tensor(0.0) for k in CURVE_COUNTS}]
-    assert math.isnan(learning_curve_values(none)["dodge/success_rate"])
+    empty = learning_curve_values(none)
+    assert math.isnan(empty["dodge/success_rate"]) and math.isnan(empty["walking/tracking_error_vx"])
 
 
 CELLS = ["none_state", "link_cbf_state", "joint_cbf_state", "none_fixedcam", "link_cbf_fixedcam",
