@@ -69,7 +69,8 @@ def _hits_within(env, steps: int) -> torch.Tensor:
 def test_filter_lowers_the_statue_hit_count():
     """A zero-action robot under +filter is hit by fewer of the 100 seeded throws than the frozen
     statue, counted over the flights (0.9 s from the reset; the zero-action robot sags and falls
-    later, after about 1.5 s)."""
+    later, after about 1.5 s). Long (about 30 s): 100 worlds twice, because the margin is small
+    (94 against 92 hits at the last run) and fewer throws would not tell the two apart."""
     n = 100
     throws = seeded_throws(n, seed=0)
     statue = DodgeEnv(cpu_config(n), freeze_robot=True)

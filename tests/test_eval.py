@@ -79,6 +79,9 @@ class _Zero(torch.nn.Module):
 
 
 def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
+    """The grid's refusals, its files, and the same rows from two worker processes. Long (about 45 s
+    beside another test): it runs the grid twice, the second time in two fresh worker processes, each
+    importing torch and Warp and building its own environments."""
     from pacman_rl.eval.grid import run_grid
 
     for name, _ in (("none_state", "none"), ("joint_cbf_state", "joint_cbf")):

@@ -220,6 +220,8 @@ def test_resume_errors_name_their_source(exported, tmp_path, capsys):
 
 
 def test_quiet_by_default_and_the_module_lists_its_commands():
+    """A fresh ``python -m pacman_rl`` prints no library start-up messages, and lists its commands.
+    About 20 s: fresh interpreters are what the test is about (start-up output), so they stay."""
     proc = _cli("eval", "--policy", "statue", "--throws", "1", "--device", "cpu")
     lines = proc.stdout.strip().splitlines()
     # the result line, after progress lines only (one comes every 10 s of a slow run)

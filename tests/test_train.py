@@ -107,7 +107,8 @@ def test_two_processes_with_gloo(tmp_path):
     """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes and
     prints alone (the header and the iteration line once, not once per process). torchrun's own
     ``torchelastic_*`` folders go to a temporary folder of the test's, removed after it (they
-    were left in /tmp at every run)."""
+    were left in /tmp at every run). Long (about 35 s beside another test): three fresh processes
+    (torchrun and its two ranks), each importing torch and Warp."""
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     env = dict(os.environ, OMP_NUM_THREADS="1", TMPDIR=str(tmp))
