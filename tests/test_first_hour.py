@@ -109,7 +109,8 @@ def test_overrides_accumulate_and_name_themselves():
 def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     """A real SIGINT to ``pacman-train``: it stops after the iteration, saves, and prints a command
     that, pasted as printed (no --config, no --set), continues the same run: its 8 worlds, its
-    settings, up to its max_iterations."""
+    settings, up to its max_iterations. About 20 s: the interrupted run is a process of its own (a
+    real signal), with its own imports and environment."""
     run = tmp_path / "run"
     sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=6", "train.save_interval=1000",
             "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp.hidden_dims=[32]"]
