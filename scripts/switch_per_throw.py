@@ -35,28 +35,28 @@ def _run(args) -> None:
     from pacman_rl.deploy.mujoco_backend import MujocoBackend
     from pacman_rl.envs.launcher import seeded_throws
 
+    class Backend(MujocoBackend):
+        """The CPU robot that also keeps the pelvis height after each control step."""
+
+        def send_targets(self, q_target):
+            super().send_targets(q_target)
+            self.heights.append(float(self.data.qpos[2]))
+
     throws = seeded_throws(args.throws, args.seed)
     times = [1.0 + args.every * k for k in range(args.throws)]
     for source in ("truth", "estimator"):
-        backend = MujocoBackend()
+        backend = Backend()
+        backend.heights = []
         loop = DeployLoop(args.policy, backend, args.walk_policy, realtime=False, ball_source=source)
-        pending, fired, modes, heights = list(enumerate(times)), [], [], []
-        for step in range(int(round((times[-1] + args.every) / loop.dt))):
-            while pending and backend.read_state().stamp >= pending[0][1] - 1e-9:
-                k, _ = pending.pop(0)
-                backend.throw(throws, k)
-                fired.append(step)
-            loop.step()
-            modes.append(loop.mode)
-            heights.append(float(backend.data.qpos[2]))
-        loop.shutdown()
+        stats = loop.run(times[-1] + args.every, throws, times)
+        modes, heights = stats.modes, backend.heights
         cells = []
-        for k, at in enumerate(fired):
+        for k, at in enumerate(stats.throw_steps):
             window = modes[at : at + 31]
             took = window.index("dodge") if "dodge" in window else "-"
             down = "(down)" if min(heights[at : at + 5]) < 0.5 else ""
             cells.append(f"{k}{'U' if bool(throws.up[k]) else 'D'}:{took}{down}")
-        print(f"{source}: switches {loop.stats.switches}, falls {loop.stats.falls}; " + " ".join(cells), flush=True)
+        print(f"{source}: switches {stats.switches}, falls {stats.falls}; " + " ".join(cells), flush=True)
 
 
 if __name__ == "__main__":

@@ -179,16 +179,9 @@ def _modes_over_throws(ball_source: str, throws, times, seconds: float):
     backend = MujocoBackend()
     loop = DeployLoop("policies/link_cbf_state/export", backend, "results/walk_cpu/export", realtime=False,
                       ball_source=ball_source)
-    pending, modes, fired = list(enumerate(times)), [], []
-    for step in range(int(round(seconds / loop.dt))):
-        while pending and backend.read_state().stamp >= pending[0][1] - 1e-9:
-            k, _ = pending.pop(0)
-            backend.throw(throws, k)
-            fired.append(step)
-        loop.step()
-        modes.append(loop.mode)
-    loop.shutdown()
-    return modes, fired, loop.stats.switches
+    stats = loop.run(seconds, throws, times)
+    assert stats.throws == len(times) == len(stats.throw_steps)
+    return stats.modes, stats.throw_steps, stats.switches
 
 
 def test_on_the_estimators_ball_the_switch_hands_over_at_each_throw_and_back_as_with_the_truth():

@@ -61,6 +61,8 @@ class LoopStats:
     """Falls, each counted once (``rewards.fall_onset``: a robot that stays down fell once)."""
     switches: int = 0
     """Walk ↔ dodge mode changes."""
+    throw_steps: list[int] = field(default_factory=list)
+    """Per throw ``run`` fired: the index (into ``modes``) of the first step it flew."""
     filter_acting: int | None = None
     """With the +filter: steps on which its projection changed the target (None: no filter)."""
     interrupted: bool = False
@@ -309,6 +311,7 @@ class DeployLoop:
                     k, _ = pending.pop(0)
                     self.backend.throw(throws, k)
                     self.stats.throws += 1
+                    self.stats.throw_steps.append(len(self.stats.modes))
                     self._throw_hit = False
                 self.step()
         except KeyboardInterrupt:

@@ -510,8 +510,11 @@ class DodgeEnv(VecEnv):
         self.trial_steps.copy_(torch.where(fire, torch.zeros_like(steps), steps))
         lc = self.link_cbf
         walking = self.walking_world & ~open_ & ~done  # the command held over this step, outside a trial
-        vel = torch.cat([rotate_inverse(st["quat"], st["base_lin_vel_w"])[:, :2], st["base_ang_vel_b"][:, 2:]], -1)
-        err = torch.where(walking.unsqueeze(-1), (vel - self.commands).abs(), 0.0)
+        if self.cfg.env.walking.fraction > 0:
+            vel = torch.cat([rotate_inverse(st["quat"], st["base_lin_vel_w"])[:, :2], st["base_ang_vel_b"][:, 2:]], -1)
+            err = torch.where(walking.unsqueeze(-1), (vel - self.commands).abs(), 0.0)
+        else:  # no walking worlds: nothing to rotate on the step's hot path
+            err = torch.zeros_like(self.commands)
         return {"curve/resolved": resolved, "curve/survived": survived, "curve/hits": hits, "curve/falls": falls,
                 "curve/throw_steps": live, "curve/clearance_sum": torch.where(live, lc.h.min(dim=-1).values, 0.0),
                 "curve/barrier_sum": torch.where(live, lc.r_clear, 0.0), "curve/walk_steps": walking,
