@@ -2,7 +2,7 @@
 
     taskset -c 0 python scripts/bench_deploy.py [--steps 3000] [--perception fixed_camera]
     taskset -c 0 python scripts/bench_deploy.py --perception state --ball-source estimator [--filter]
-    taskset -c 0 python scripts/bench_deploy.py --camera realsense [--camera-mount d435i_trained_pose]
+    taskset -c 0 python scripts/bench_deploy.py --camera realsense [--camera-worker process|thread|inline]
     taskset -c 0 python scripts/bench_deploy.py --camera realsense --camera-bag FILE.db3
 
 Builds trained-shape exports (rsl-rl's 512-256-128 MLP actors with observation normalisers,
@@ -18,13 +18,16 @@ otherwise idle machine; ``taskset -c 0`` pins it to one core.
 
 ``--camera realsense``: the robot's real camera path instead of the simulator's camera: the G1
 backend in dry run beside the simulated robot, its camera a ``HeadCamera`` reading a D435i through
-pyrealsense2 — a software device (``SoftwareD435``: the nominal D435i's 848 × 480 depth and RGB at
-60 Hz, or ``--camera-mode``) fed, after each step's target (outside the timed part, as a camera's USB transfer is), the
-next of 40 frame pairs pre-rendered by ray casting the simulated scene from ``--camera-mount`` as a
-ball flies from 3.5 m to the robot's head — or a recording (``--camera-bag``), paced by the
-simulation's clock. Each step then pays for the syncer, alignment, segmentation, the SDK's point
-cloud, the reprojection into the trained camera and the node at the real resolution; their mean
-times per new frame pair are printed too.
+pyrealsense2 — a software device (``SoftwarePlayback``: the nominal D435i's 848 × 480 depth and
+RGB at 60 Hz, or ``--camera-mode``) streaming, at its frame rate on the robot's clock, 40 frame
+pairs pre-rendered by ray casting the simulated scene from ``--camera-mount`` as a ball flies from
+3.5 m to the robot's head — or a recording (``--camera-bag``). The camera's work (syncer,
+alignment, segmentation, the SDK's point cloud, the reprojection into the trained camera) runs
+where ``--camera-worker`` puts it: a process of its own on another core (the default, as
+``pacman-play``), a thread, or inline in the step; the node's work at the real resolution is in the
+step either way. The loop then keeps the 20 ms period (``realtime``), as a camera streams in real
+time, and the camera's frame rate, latency (capture to result) and mean stage times per frame
+pair are printed beside the step's.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import json
 import platform
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -92,42 +96,44 @@ def flight_frames(sim, mount, camera, n: int = 40):
 
 
 def realsense_backend(meta: dict, sim, mount_name: str, bag: str | None, mode_text: str = "848x480@60",
-                      threaded: bool = True):
-    """The G1 in dry run beside ``sim``, its camera the RealSense path (a software D435i with the
-    datasheet's fields of view at ``mode_text``, or ``bag``), on a thread of its own (``threaded``)."""
-    import time
+                      worker: str = "process", cpus=None, tmp: Path | None = None):
+    """The G1 in dry run beside ``sim``, its camera the RealSense path: a software D435i with the
+    datasheet's fields of view at ``mode_text`` (``SoftwarePlayback``: the pre-rendered flight played
+    at the camera's rate on the robot's clock), or ``bag``; the camera's work on ``worker``: a
+    process of its own on ``cpus`` (``CameraProcess``), a thread, or inline in the control step."""
+    from functools import partial
 
-    from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435
+    from pacman_rl.deploy.camera_process import CameraProcess
+    from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode, SoftwareD435, SoftwarePlayback
     from pacman_rl.deploy.reprojection import CameraMount, Pinhole
     from pacman_rl.deploy.unitree import G1LowLevel
 
     mount = CameraMount.parse(mount_name)
     clock = lambda: float(sim.data.time)  # noqa: E731 - the robot's clock in a dry run
     if bag is not None:
-        camera = HeadCamera(RealSenseCamera(bag=bag, clock=clock), meta["depth"], mount, threaded=threaded)
-        return G1LowLevel(meta, dry_run=True, sim=sim, camera=camera), camera, "recording " + Path(bag).name
-    mode = RealSenseMode.parse(mode_text)
-    device = SoftwareD435(Pinhole.from_fov(mode.width, mode.height, 87.0, 58.0),
-                          Pinhole.from_fov(*mode.color_size, 69.4, 42.5), fps=mode.fps)
-    frames = flight_frames(sim, mount, device)
-    k = [0]
+        opener, dev = partial(RealSenseCamera, bag=bag), "recording " + Path(bag).name
+    else:
+        mode = RealSenseMode.parse(mode_text)
+        depth_pin = Pinhole.from_fov(mode.width, mode.height, 87.0, 58.0)
+        color_pin = Pinhole.from_fov(*mode.color_size, 69.4, 42.5)
+        frames = flight_frames(sim, mount, SoftwareD435(depth_pin, color_pin, fps=mode.fps))
+        path = Path(tmp) / "flight.npz"
+        np.savez(path, depth=np.stack([f[0] for f in frames]), rgb=np.stack([f[1] for f in frames]))
+        opener = partial(SoftwarePlayback, str(path), depth_pin, color_pin, mode.fps)
+        dev = f"software D435i {mode.width}x{mode.height}@{mode.fps}"
+    if worker == "process":
+        camera = CameraProcess(opener, meta["depth"], mount, clock=clock, cpus=cpus)
+    else:
+        camera = HeadCamera(opener(clock=clock), meta["depth"], mount, threaded=worker == "thread")
+    return G1LowLevel(meta, dry_run=True, sim=sim, camera=camera), camera, dev
 
-    def feed() -> None:
-        device.push(*frames[k[0] % len(frames)], time.time() * 1e3)
-        k[0] += 1
 
-    class FedG1(G1LowLevel):
-        def send_targets(self, q_target) -> None:
-            super().send_targets(q_target)
-            feed()  # the camera's next frame arrives while the robot moves (not timed)
+def other_cores() -> list[int] | None:
+    """The cores this process is not pinned to (None: it may run on all)."""
+    import os
 
-    source = RealSenseCamera(mode, device=device.device, clock=clock)
-    for _ in range(2):
-        feed()
-    time.sleep(0.05)
-    camera = HeadCamera(source, meta["depth"], mount, threaded=threaded)
-    dev = f"software D435i {device.depth_intrinsics.width}x{device.depth_intrinsics.height}@{device.fps}"
-    return FedG1(meta, dry_run=True, sim=sim, camera=camera), camera, dev
+    rest = sorted(set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0))
+    return rest or None
 
 
 def main(argv=None) -> None:
@@ -143,14 +149,22 @@ def main(argv=None) -> None:
                     help="--camera realsense: the mount the frames are rendered from and reprojected through")
     ap.add_argument("--camera-bag", default=None, help="--camera realsense: replay this recording instead")
     ap.add_argument("--camera-mode", default="848x480@60", help="--camera realsense: the software D435i's mode")
-    ap.add_argument("--camera-inline", action="store_true",
-                    help="--camera realsense: read, segment and reproject each frame inside the control step "
-                         "(the default: on the camera's own thread, as pacman-play does)")
+    ap.add_argument("--camera-worker", default="process", choices=["process", "thread", "inline"],
+                    help="--camera realsense: where each frame pair is read, segmented and reprojected: a process "
+                         "of its own (the default, as pacman-play does), a thread, or inside the control step")
+    ap.add_argument("--camera-cpus", default=None,
+                    help="--camera-worker process: the cores of the camera's process, e.g. 1 (default: the cores "
+                         "this process is not pinned to, e.g. all but 0 under taskset -c 0)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="keep the 20 ms period (the default with --camera realsense; without: steps back to back)")
+    ap.add_argument("--wait", default="sleep", choices=["sleep", "spin"],
+                    help="in real time, how the loop waits out each period: sleep (as pacman-play), or spin (a busy "
+                         "wait that keeps the core awake: deploy.loop.spin_sleep)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
     from pacman_rl.contract import load_policy
-    from pacman_rl.deploy.loop import DeployLoop
+    from pacman_rl.deploy.loop import DeployLoop, spin_sleep
     from pacman_rl.deploy.mujoco_backend import MujocoBackend
     from pacman_rl.envs.launcher import seeded_throws
 
@@ -162,29 +176,31 @@ def main(argv=None) -> None:
         walk = trained_shape_export("walk.yaml", Path(tmp) / "walk")
         sim = MujocoBackend(gimbal=args.perception == "gimbal")
         backend = sim
+        cpus = None
         if args.camera == "realsense":
+            cpus = [int(c) for c in args.camera_cpus.split(",")] if args.camera_cpus else other_cores()
             backend, camera, camera_name = realsense_backend(load_policy(dodge)[1], sim, args.camera_mount,
-                                                             args.camera_bag, args.camera_mode,
-                                                             threaded=not args.camera_inline)
-        loop = DeployLoop(dodge, backend, walk, realtime=False, ball_source=args.ball_source,
-                          barrier_filter=args.filter)
+                                                             args.camera_bag, args.camera_mode, args.camera_worker,
+                                                             cpus, Path(tmp))
+        # a camera streams in real time: with one, the loop keeps the 20 ms period (the camera's frame rate
+        # and latency mean nothing on a loop faster than the robot's)
+        realtime = args.realtime or camera is not None
+        loop = DeployLoop(dodge, backend, walk, realtime=realtime, ball_source=args.ball_source,
+                          barrier_filter=args.filter, sleep=spin_sleep if args.wait == "spin" else time.sleep)
         seconds = args.steps * loop.dt
         times = list(np.arange(1.0, seconds, 3.0))
         stats = loop.run(seconds, seeded_throws(len(times), 0), times)
         if camera is not None:
-            stage_ms = {key: round(v, 3) for key, v in camera.mean_timings().items()}
-            stage_ms["frame_pairs"] = camera.frames
-            stage_ms["coverage_2m"] = round(camera.coverage((2.0,))[0].fraction, 3)
-            if camera.thread is not None:
-                lat_c = 1e3 * np.array(camera.latencies or [0.0])
-                stage_ms.update(thread=True, frame_rate_hz=round(camera.frame_rate, 1),
-                                latency_mean_ms=round(float(lat_c.mean()), 2),
-                                latency_worst_ms=round(float(lat_c.max()), 2))
+            stage_ms = {key: round(v, 3) for key, v in camera.summary().items()}
+            stage_ms.update(worker=args.camera_worker, coverage_2m=round(camera.coverage((2.0,))[0].fraction, 3))
+            if args.camera_worker == "process":
+                stage_ms["cpus"] = cpus or "inherited"
             camera.close()
     lat = 1e3 * np.array(stats.latencies)
     row = {"policy": args.perception, "ball_source": args.ball_source, "filter": args.filter,
            "camera": camera_name + (f", mount {args.camera_mount}" if camera is not None else ""),
-           "steps": len(lat), "mean_ms": round(float(lat.mean()), 3),
+           "realtime": realtime, "wait": args.wait if realtime else None, "steps": len(lat),
+           "mean_ms": round(float(lat.mean()), 3),
            "p99_ms": round(float(np.percentile(lat, 99)), 3), "worst_ms": round(float(lat.max()), 3),
            "deadline_misses": int((lat > 1e3 * loop.dt).sum()), "over_4ms": int((lat > 4.0).sum()),
            "worst_at_step": int(lat.argmax()), "mode_switches": stats.switches,

@@ -554,7 +554,9 @@ def test_the_camera_thread_never_blocks_a_step_and_gives_the_newest_frame(scene)
         assert time.monotonic() < deadline, "the thread gave no new frame pair"
         time.sleep(0.001)
     newest = head()
-    assert newest[2] > first[2] and newest[1].any() and len(head.latencies) >= 1 and head.latencies[-1] >= 0
+    summary = head.summary()
+    assert newest[2] > first[2] and newest[1].any() and summary["frame_pairs"] >= 1
+    assert summary["latency_mean_ms"] >= 0 and summary["segment_ms"] > 0
     frame, report = node_frame(newest)
     assert report.reason == "ok"
     head._error = CameraError("the camera went away")  # what the thread leaves when a read fails
@@ -564,14 +566,97 @@ def test_the_camera_thread_never_blocks_a_step_and_gives_the_newest_frame(scene)
     assert not head.thread.is_alive()
 
 
+class BreakingSegmenter:
+    """The colour segmenter until its ``after``-th image, then a ``ValueError`` (picklable: it goes to a
+    camera process)."""
+
+    def __init__(self, after: int):
+        from pacman_rl.deploy.segmenter import ColorSegmenter
+
+        self.inner, self.after, self.calls = ColorSegmenter(("orange",)), after, 0
+
+    def __call__(self, rgb, depth):
+        self.calls += 1
+        if self.calls > self.after:
+            raise ValueError("the segmenter broke")
+        return self.inner(rgb, depth)
+
+
+@needs_rs
+def test_the_camera_process_gives_the_newest_frame_at_once_on_the_robots_clock(scene, tmp_path):
+    """``CameraProcess``: a software D435i streaming two scenes (the ball at two places) at 60 Hz in
+    the child. ``camera()`` never waits (200 calls, each well under a millisecond); each result is,
+    bit for bit, what ``HeadCamera`` makes of that frame pair in this process; both pairs come
+    through, newest first (the stamps of successive new results rise, each within two frame periods
+    of the parent's clock); the stamps are on the parent's clock (here 1000 s ahead of
+    ``time.monotonic``: mirrored, not the child's own); a failure in the child is one
+    ``CameraError`` at the next call; ``close`` ends the child."""
+    from functools import partial
+
+    from pacman_rl.deploy.camera_process import CameraProcess
+    from pacman_rl.deploy.realsense import CameraError, HeadCamera, SoftwarePlayback
+
+    depth_pin, color_pin = D435I_424
+    views = []
+    for pos in ((2.5, 0.1, 1.5), (2.0, -0.3, 1.3)):
+        scene.place(pos, 0.1)
+        views.append(scene.views(TEST_MOUNT, depth_pin, color_pin))
+    path = tmp_path / "two.npz"
+    np.savez(path, depth=np.stack([v[0] for v in views]), rgb=np.stack([v[1] for v in views]))
+    opener = partial(SoftwarePlayback, str(path), depth_pin, color_pin, 60)
+    inline = []  # what HeadCamera makes of each scene here: the reference
+    for k in range(2):
+        one = {"depth": np.stack([views[k][0]]), "rgb": np.stack([views[k][1]])}
+        head = HeadCamera(SoftwarePlayback(one, depth_pin, color_pin, 60), META, TEST_MOUNT)
+        inline.append(head()[0])
+        head.close()
+    assert not np.array_equal(inline[0], inline[1], equal_nan=True)
+    clock = lambda: 1000.0 + time.monotonic()  # noqa: E731 - a robot clock the child cannot read itself
+    camera = CameraProcess(opener, META, TEST_MOUNT, clock=clock)
+    try:
+        seen, stamps, calls = set(), [], []
+        deadline = time.monotonic() + 10.0
+        while len(stamps) < 12:
+            assert time.monotonic() < deadline, f"{len(stamps)} new results in 10 s"
+            t0 = time.perf_counter()
+            depth, mask, stamp = camera()
+            calls.append(time.perf_counter() - t0)
+            if not stamps or stamp != stamps[-1]:
+                assert stamps == [] or stamp > stamps[-1]
+                assert 0.0 <= clock() - stamp < 2.5 / 60 + 0.05, clock() - stamp  # the newest, on our clock
+                match = [k for k in range(2) if np.array_equal(depth, inline[k], equal_nan=True)]
+                assert len(match) == 1 and np.array_equal(mask, np.isfinite(depth))
+                seen.add(match[0])
+                stamps.append(stamp)
+            time.sleep(0.004)
+        assert seen == {0, 1}
+        assert max(calls) < 5e-3 and np.median(calls) < 2e-4, (max(calls), np.median(calls))
+        summary = camera.summary()
+        assert summary["frame_pairs"] >= 11 and summary["segment_ms"] > 0 and camera.frames >= 12
+        assert camera.coverage_line().startswith("camera: Intel RealSense D435I")
+    finally:
+        camera.close()
+    assert not camera.process.is_alive()
+    broken = CameraProcess(opener, META, TEST_MOUNT, BreakingSegmenter(after=3))
+    try:
+        with pytest.raises(CameraError, match="head camera process: ValueError: the segmenter broke"):
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                broken()
+                time.sleep(0.005)
+    finally:
+        broken.close()
+
+
 @needs_rs
 def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
     """A fixed-camera policy with the walk policy, the head camera a software D435i fed each step
     with the simulated robot's own view of the scene (mount ``d435i_trained_pose``): the switch,
     deciding from the robot's own eyes (the estimator on the reprojected frame), hands over within
-    each throw's flight and takes the robot back after it. Long (about 40 s on an idle core): each of
-    its 250 steps ray-casts the D435i's two 424 × 240 images of the scene and runs the whole camera
-    path through the SDK."""
+    each throw's flight and takes the robot back after it. The camera (mode 424 × 240 @ 30) gets a frame
+    pair after every other control step, 25 Hz. Long (about 25 s on an idle core): each pair
+    ray-casts the D435i's two 424 × 240 images of the scene and runs the whole camera path through
+    the SDK."""
     import mujoco
 
     from pacman_rl.contract import load_policy
@@ -589,7 +674,7 @@ def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
     sim = MujocoBackend()
     mount = MOUNTS["d435i_trained_pose"]
     depth_pin, color_pin = D435I_424
-    device = SoftwareD435(depth_pin, color_pin)
+    device = SoftwareD435(depth_pin, color_pin, fps=30)
     torso = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
     groups = np.zeros(6, dtype=np.uint8)
     groups[[0, BALL_GROUP, ROBOT_COLLISION_GROUP]] = 1
@@ -600,11 +685,15 @@ def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
         device.push(depth, rgb, time.time() * 1e3)
 
     class Fed(G1LowLevel):
+        steps = 0
+
         def send_targets(self, q_target):
             super().send_targets(q_target)
-            feed()
+            self.steps += 1
+            if self.steps % 2 == 0:  # 25 Hz beside the loop's 50 Hz
+                feed()
 
-    source = RealSenseCamera(RealSenseMode(424, 240, 60), device=device.device, clock=lambda: float(sim.data.time))
+    source = RealSenseCamera(RealSenseMode(424, 240, 30), device=device.device, clock=lambda: float(sim.data.time))
     for _ in range(2):  # streaming: the first frames come through the SDK's threads
         feed()
     time.sleep(0.05)

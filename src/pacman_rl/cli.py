@@ -356,6 +356,9 @@ def play_main(argv=None) -> None:
     ap.add_argument("--camera-mode", default="848x480@60", metavar="WxH@FPS[,CWxCH]",
                     help="--camera realsense: depth (and RGB) size and rate (default 848x480@60)")
     ap.add_argument("--camera-serial", default=None, help="--camera realsense: which camera (default: the only one)")
+    ap.add_argument("--camera-cpus", default=None, metavar="N[,N]",
+                    help="--camera realsense: the cores of the camera's process (read, align, segment, reproject), "
+                         "e.g. 3 (default: any the OS gives it); keep them apart from the control loop's")
     ap.add_argument("--ball-color", default="orange", metavar="NAME[,NAME]",
                     help="--camera realsense: the ball's colour presets for the RGB segmenter (deploy/segmenter.py)")
     ap.add_argument("--verbose", action="store_true", help="show library start-up messages")
@@ -460,25 +463,25 @@ def _close_camera(camera) -> None:
 
 
 def _realsense_camera(args, meta: dict, sim):
-    """The ``HeadCamera`` of ``--camera realsense``: its stamps on the robot's clock (the simulated G1's
-    time in a dry run beside one, else ``time.monotonic``, as ``G1LowLevel.read_state``)."""
+    """The head camera of ``--camera realsense``, in a process of its own (``CameraProcess``): its
+    stamps on the robot's clock (the simulated G1's time in a dry run beside one, else
+    ``time.monotonic``, as ``G1LowLevel.read_state``)."""
     import time
+    from functools import partial
 
-    from pacman_rl.deploy.realsense import HeadCamera, RealSenseCamera, RealSenseMode
+    from pacman_rl.deploy.camera_process import CameraProcess
+    from pacman_rl.deploy.realsense import RealSenseCamera, RealSenseMode, import_realsense
     from pacman_rl.deploy.reprojection import CameraMount
     from pacman_rl.deploy.segmenter import ColorSegmenter
 
     mount = CameraMount.parse(args.camera_mount)
     mode = RealSenseMode.parse(args.camera_mode)
     segmenter = ColorSegmenter(tuple(c.strip() for c in args.ball_color.split(",") if c.strip()))
+    cpus = [int(c) for c in args.camera_cpus.split(",")] if args.camera_cpus else None
+    import_realsense()  # pyrealsense2 missing: one line here, before a process starts
     clock = (lambda: float(sim.data.time)) if sim is not None else time.monotonic
-    source = RealSenseCamera(mode, bag=args.camera_bag, record=args.camera_record, serial=args.camera_serial,
-                             clock=clock)
-    try:
-        camera = HeadCamera(source, meta["depth"], mount, segmenter, threaded=True)  # off the control thread
-    except BaseException:
-        source.close()
-        raise
+    opener = partial(RealSenseCamera, mode, bag=args.camera_bag, record=args.camera_record, serial=args.camera_serial)
+    camera = CameraProcess(opener, meta["depth"], mount, segmenter, clock=clock, cpus=cpus)  # off the control core
     print(camera.coverage_line(), flush=True)
     return camera
 

@@ -107,6 +107,16 @@ def constant_command(vx: float, vy: float, wz: float):
     return lambda xy, yaw, home_xy, home_yaw: command
 
 
+def spin_sleep(seconds: float) -> None:
+    """Wait ``seconds`` without sleeping (a busy wait on ``time.perf_counter``): the control core stays
+    awake between steps. A step after a real sleep starts on a core the OS has let idle, with cold
+    caches (on this repository's 2-core VM it then costs 2.3×, ``bench_deploy.py --wait``). For a
+    loop on a core of its own (``taskset``/``isolcpus``), as real-time control loops run."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
 class DeployLoop:
     """Drive ``backend`` with the dodge policy at ``policy`` (and a walk policy between throws).
 

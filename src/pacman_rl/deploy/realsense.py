@@ -40,10 +40,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pacman_rl.deploy.perception_node import GateConfig, pool_factor
 from pacman_rl.deploy.reprojection import (
     MOUNTS,
     NOMINAL_D435I_COLOR,
@@ -58,6 +58,9 @@ from pacman_rl.deploy.reprojection import (
     oversample_for,
 )
 from pacman_rl.deploy.segmenter import BallSegmenter, ColorSegmenter
+
+if TYPE_CHECKING:
+    from pacman_rl.deploy.perception_node import GateConfig
 
 PRODUCTS = ("D435",)
 """Accepted cameras: the product name must contain one of these (D435, D435i, D435f, D435if)."""
@@ -615,14 +618,18 @@ class SoftwareD435:
         return sensor.add_video_stream(vs).as_video_stream_profile()
 
     def z16(self, depth_m: np.ndarray) -> np.ndarray:
-        """(H, W) planar depth, m (NaN / inf / ≤ 0: no return) → the device's z16 counts."""
+        """(H, W) planar depth, m (NaN / inf / ≤ 0: no return) → the device's z16 counts (uint16 counts
+        are taken as they are)."""
+        if isinstance(depth_m, np.ndarray) and depth_m.dtype == np.uint16:
+            return depth_m
         d = np.asarray(depth_m, dtype=np.float64)
         ok = np.isfinite(d) & (d > 0)
         return np.where(ok, np.clip(np.round(np.where(ok, d, 0) / self.depth_units), 0, 65535), 0).astype(np.uint16)
 
     def push(self, depth_m: np.ndarray, rgb: np.ndarray, timestamp_ms: float, domain: str = "global_time") -> int:
-        """Feed one depth (H, W) m + RGB (H, W, 3) uint8 pair stamped ``timestamp_ms`` in ``domain``; its
-        frame number is returned. One-line ``ValueError`` on a shape that is not the streams'."""
+        """Feed one depth (H, W) m (or uint16 z16 counts, ``z16``) + RGB (H, W, 3) uint8 pair stamped
+        ``timestamp_ms`` in ``domain``; its frame number is returned. One-line ``ValueError`` on a shape
+        that is not the streams'."""
         rs = self.rs
         d, c = self.depth_intrinsics, self.color_intrinsics
         depth_m, rgb = np.asarray(depth_m), np.asarray(rgb)
@@ -646,7 +653,72 @@ class SoftwareD435:
         return number
 
 
+class SoftwarePlayback(RealSenseCamera):
+    """A ``RealSenseCamera`` on a ``SoftwareD435`` that streams by itself, as a connected camera does:
+    the (depth, RGB) pairs of ``frames`` — an ``.npz`` file or a mapping with ``depth`` (N, H, W) m or
+    z16 counts and ``rgb`` (N, H, W, 3) uint8, of the intrinsics ``depth`` and ``color`` — played in a
+    loop from a thread of its own, one pair every 1/``fps`` s of the robot's ``clock``, each stamped
+    with the wall clock's time of its push (a D435's global-time domain). The latency bench and the
+    tests run the camera path on it without a camera; its arguments are a file name and plain data,
+    so a camera process can open it (``CameraProcess(partial(SoftwarePlayback, FILE, depth, color))``).
+    ``pushed``: pairs pushed so far."""
+
+    def __init__(self, frames, depth: Pinhole, color: Pinhole, fps: int = 60, clock=time.monotonic,
+                 wall_clock=time.time, timeout: float = 5.0):
+        if isinstance(frames, (str, Path)):
+            with np.load(frames) as f:
+                frames = {"depth": f["depth"], "rgb": f["rgb"]}
+        self.software = SoftwareD435(depth, color, fps=fps)
+        self._depth = [self.software.z16(d) for d in frames["depth"]]  # the counts once, not per push
+        self._rgb = [np.ascontiguousarray(c) for c in frames["rgb"]]
+        if not self._depth or len(self._depth) != len(self._rgb):
+            raise ValueError(f"SoftwarePlayback: {len(self._depth)} depth and {len(self._rgb)} RGB frames (expected "
+                             "as many of each, at least one)")
+        super().__init__(RealSenseMode(depth.width, depth.height, fps, color.width, color.height),
+                         device=self.software.device, clock=clock, wall_clock=wall_clock, timeout=timeout)
+        self.pushed = 0
+        self._stop_feed = threading.Event()
+        self._feeder = threading.Thread(target=self._feed, name="software-d435", daemon=True)
+        self._feeder.start()
+
+    def _feed(self) -> None:
+        period, due = 1.0 / self.software.fps, float(self.clock())
+        while not self._stop_feed.is_set():
+            now = float(self.clock())
+            if now >= due:
+                k = self.pushed % len(self._depth)
+                self.software.push(self._depth[k], self._rgb[k], self.wall_clock() * 1e3)
+                self.pushed += 1
+                due = max(due + period, now)  # behind (a stalled clock's jump): one pair now, not a burst
+            self._stop_feed.wait(0.0005)
+
+    def close(self) -> None:
+        self._stop_feed.set()
+        if self._feeder.is_alive() and self._feeder is not threading.current_thread():
+            self._feeder.join(timeout=1.0)
+        super().close()
+
+
 # ---------------------------------------------------------------------------------------- the head camera
+
+STAT_FIELDS = ("pairs", "latency_sum_s", "latency_max_s", "first_stamp", "last_stamp", "read_align_ms",
+               "segment_ms", "reproject_ms")
+"""The head camera's running totals over the frame pairs it processed after the first (one float64
+vector, so a camera process can keep them in shared memory): pairs, capture-to-result latency sum
+and worst (s, the robot's clock), the first and last capture stamps, and each stage's time summed (ms)."""
+
+
+def camera_summary(totals: np.ndarray) -> dict[str, float]:
+    """The console's and the bench's view of ``STAT_FIELDS`` totals: frame pairs, frame rate (per s of
+    capture time), latency mean and worst (ms), and each stage's mean time (ms)."""
+    t = dict(zip(STAT_FIELDS, (float(v) for v in totals), strict=True))
+    n = t["pairs"]
+    span = t["last_stamp"] - t["first_stamp"]
+    out = {"frame_pairs": int(n), "frame_rate_hz": (n - 1) / span if n > 1 and span > 0 else 0.0,
+           "latency_mean_ms": 1e3 * t["latency_sum_s"] / n if n else 0.0, "latency_worst_ms": 1e3 * t["latency_max_s"]}
+    out.update({key: t[key] / n if n else 0.0 for key in STAT_FIELDS[5:]})
+    return out
+
 
 class HeadCamera:
     """The G1's head camera as the deploy loop takes it: ``camera()`` → (depth (H', W') m, ball mask
@@ -654,29 +726,37 @@ class HeadCamera:
 
     Per new frame pair: ``segmenter`` (default ``ColorSegmenter(("orange",))``) on the aligned RGB
     and depth → the mask's 3-D points (the SDK's point cloud) → ``Reprojector`` into the trained
-    camera at (9k·m, 16k·m): k the perception node's pooling factor, m = ``oversample`` (None:
-    from the real camera's focal length, ``oversample_for``). The perception node then reduces it
-    by ball coverage to (9k, 16k), pools and gates it. Where the real camera does not see, the
-    image has no return (far). Between frame pairs the last result is given again with its stamp
-    (the node calls it a repeat, and a stale one once it is old). ``timings``: the last pair's
-    stage times, ms (align, segment, reproject).
+    camera at (9k·m, 16k·m): k the perception node's pooling factor (``factor``; None: from
+    ``meta_depth`` and ``gates``), m = ``oversample`` (None: from the real camera's focal length,
+    ``oversample_for``). The perception node then reduces it by ball coverage to (9k, 16k), pools
+    and gates it. Where the real camera does not see, the image has no return (far). Between frame
+    pairs the last result is given again with its stamp (the node calls it a repeat, and a stale
+    one once it is old). ``timings``: the last pair's stage times, ms (read + align, segment,
+    reproject); ``totals`` (``STAT_FIELDS``) and ``summary()``: over all pairs since the first.
 
-    ``threaded`` (``start``): the frame pairs are read, segmented and reprojected on a thread of
-    their own, and ``camera()`` gives the newest finished result at once, with its capture stamp
-    (the perception node's staleness gate still acts); a late or dropped frame never blocks a
-    control step. ``frame_rate`` and ``latency`` (capture to result, on the robot's clock) say
-    how the camera keeps up. Without it, each ``camera()`` call does that work itself (what a
-    control step then pays). An error on the thread is raised by the next ``camera()``.
+    Where the work runs: by default inside ``camera()``, i.e. in the control step. ``threaded``
+    (``start``): on a thread of its own, and ``camera()`` gives the newest finished result at once,
+    with its capture stamp (the node's staleness gate still acts). The SDK's alignment and point
+    cloud hold Python's GIL while they run, so a thread still delays the control step by most of
+    their time; ``CameraProcess`` (``deploy/camera_process.py``) runs this class in a process of
+    its own instead. An error on the thread is raised by the next ``camera()``.
     """
 
     def __init__(self, source: RealSenseCamera, meta_depth: dict, mount: CameraMount | None = None,
                  segmenter: BallSegmenter | None = None, gates: GateConfig | None = None,
-                 oversample: int | None = None, threaded: bool = False):
+                 oversample: int | None = None, threaded: bool = False, factor: int | None = None):
         self.source = source
+        self.name: str = source.name
+        """The camera, as ``describe`` names it."""
         self.mount = mount or MOUNTS["g1_head_d435i"]
         self.segmenter = segmenter or ColorSegmenter(("orange",))
-        self.factor = pool_factor(meta_depth, gates)
+        if factor is None:
+            from pacman_rl.deploy.perception_node import pool_factor  # imports torch: a camera process passes k
+
+            factor = pool_factor(meta_depth, gates)
+        self.factor = int(factor)
         self.trained = TrainedCamera.from_meta(meta_depth, self.factor)
+        self.clock = getattr(source, "clock", time.monotonic)
         first = source.wait()
         self.oversample = oversample or oversample_for(min(first.intrinsics.fx, first.intrinsics.fy), self.trained)
         self.image_camera = self.trained.scaled(self.oversample)
@@ -685,14 +765,10 @@ class HeadCamera:
         self.calibration = (first.depth_intrinsics, first.color_intrinsics, first.depth_to_color)
         """The camera's (depth intrinsics, RGB intrinsics, (R, t) RGB ← depth), from the device."""
         self.timings: dict[str, float] = {}
-        self.timing_totals: dict[str, float] = {}
-        """Each stage's time summed over the frame pairs processed, ms."""
+        self.totals = np.zeros(len(STAT_FIELDS))
+        """Running totals over the frame pairs processed after the first (``STAT_FIELDS``)."""
         self.frames = 0
-        """Frame pairs processed."""
-        self.latencies: list[float] = []
-        """Per frame pair processed on the thread: its capture stamp to its result, s (robot's clock)."""
-        self.stamps: list[float] = []
-        """The capture stamps of the frame pairs processed on the thread, s."""
+        """Frame pairs processed (the first, read at start, included)."""
         self._last = self._process(first)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -708,48 +784,55 @@ class HeadCamera:
             self.thread.start()
 
     def _run(self) -> None:
-        clock = getattr(self.source, "clock", time.monotonic)
         try:
             while not self._stop.is_set():
-                t0 = time.perf_counter()
-                frame = self.source.read()
-                if frame is None:
+                if self.poll() is None:
                     self._stop.wait(0.001)  # nothing new: look again in a millisecond
-                    continue
-                t1 = time.perf_counter()
-                result = self._process(frame)
-                self.timings["read_align_ms"] = 1e3 * (t1 - t0)
-                with self._lock:
-                    self._last = result
-                    for key, value in self.timings.items():
-                        self.timing_totals[key] = self.timing_totals.get(key, 0.0) + value
-                    self.latencies.append(float(clock()) - frame.stamp)
-                    self.stamps.append(frame.stamp)
         except BaseException as err:  # noqa: BLE001 - handed to the control thread's next camera() call
             self._error = err
 
+    def poll(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Read the newest new frame pair and process it: its result, or None if no pair is new. Adds
+        the pair to ``totals`` (its latency: capture to result, on the source's clock)."""
+        t0 = time.perf_counter()
+        frame = self.source.read()
+        if frame is None:
+            return None
+        t1 = time.perf_counter()
+        result = self._process(frame)
+        self.timings["read_align_ms"] = 1e3 * (t1 - t0)
+        latency = float(self.clock()) - frame.stamp
+        with self._lock:
+            self._last = result
+            t = self.totals
+            if t[0] == 0:
+                t[3] = frame.stamp
+            t[0] += 1
+            t[1] += latency
+            t[2] = max(t[2], latency)
+            t[4] = frame.stamp
+            for k, key in enumerate(STAT_FIELDS[5:], start=5):
+                t[k] += self.timings.get(key, 0.0)
+        return result
+
+    def summary(self) -> dict[str, float]:
+        """``camera_summary`` of the totals so far."""
+        with self._lock:
+            return camera_summary(self.totals.copy())
+
     @property
     def frame_rate(self) -> float:
-        """Frame pairs processed per second of capture time on the thread (0 before two)."""
-        with self._lock:
-            span = self.stamps[-1] - self.stamps[0] if len(self.stamps) > 1 else 0.0
-            return (len(self.stamps) - 1) / span if span > 0 else 0.0
+        """Frame pairs processed per second of capture time (0 before two)."""
+        return self.summary()["frame_rate_hz"]
 
     def coverage(self, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
         """Which part of the trained field of view this camera's depth and RGB both see (its own
         calibration, this mount), at planar depths ``depths`` m."""
-        depth, color, d2c = self.calibration
-        return field_coverage(self.trained, [(depth, self.mount, (np.eye(3), np.zeros(3))), (color, self.mount, d2c)],
-                              depths, min_range)
+        return camera_coverage(self, depths, min_range)
 
     def coverage_line(self, depth: float = 2.0) -> str:
         """One line for the console: how much of the trained view this camera covers at ``depth`` m."""
-        cov = self.coverage((depth,))[0]
-        line = (f"camera: {self.source.name} on mount {self.mount.name} sees {100 * cov.fraction:.0f} % of the trained "
-                f"camera's field of view at {depth:g} m")
-        if cov.fraction < 0.5:
-            line += " (the policy sees no ball outside it: README 'Real depth camera')"
-        return line
+        return camera_coverage_line(self, depth)
 
     def _process(self, frame: RealSenseFrame):
         t0 = time.perf_counter()
@@ -773,22 +856,13 @@ class HeadCamera:
                 raise self._error
             with self._lock:
                 return self._last
-        t0 = time.perf_counter()
-        frame = self.source.read()
-        if frame is not None:
-            t1 = time.perf_counter()
-            self._last = self._process(frame)
-            self.timings["read_align_ms"] = 1e3 * (t1 - t0)
-            for key, value in self.timings.items():
-                self.timing_totals[key] = self.timing_totals.get(key, 0.0) + value
+        self.poll()
         return self._last
 
     def mean_timings(self) -> dict[str, float]:
-        """Each stage's mean time per frame pair read by ``camera()`` (or the thread), ms (not the
-        first, read at start)."""
-        with self._lock:
-            n = max(1, self.frames - 1)
-            return {key: total / n for key, total in self.timing_totals.items()}
+        """Each stage's mean time per frame pair processed after the first, ms."""
+        summary = self.summary()
+        return {key: summary[key] for key in STAT_FIELDS[5:]}
 
     def close(self) -> None:
         """Stop the thread (if any), then the camera."""
@@ -798,5 +872,23 @@ class HeadCamera:
         self.source.close()
 
 
-__all__ = ["CameraError", "RealSenseMode", "RealSenseCamera", "RealSenseFrame", "SoftwareD435", "HeadCamera",
+def camera_coverage(camera, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
+    """``HeadCamera.coverage`` of any head camera with ``trained``, ``mount`` and ``calibration``."""
+    depth, color, d2c = camera.calibration
+    return field_coverage(camera.trained, [(depth, camera.mount, (np.eye(3), np.zeros(3))),
+                                           (color, camera.mount, d2c)], depths, min_range)
+
+
+def camera_coverage_line(camera, depth: float = 2.0) -> str:
+    """``HeadCamera.coverage_line`` of any head camera with ``name`` and what ``camera_coverage`` needs."""
+    cov = camera_coverage(camera, (depth,))[0]
+    line = (f"camera: {camera.name} on mount {camera.mount.name} sees {100 * cov.fraction:.0f} % of the trained "
+            f"camera's field of view at {depth:g} m")
+    if cov.fraction < 0.5:
+        line += " (the policy sees no ball outside it: README 'Real depth camera')"
+    return line
+
+
+__all__ = ["CameraError", "RealSenseMode", "RealSenseCamera", "RealSenseFrame", "SoftwareD435", "SoftwarePlayback",
+           "HeadCamera", "STAT_FIELDS", "camera_summary",
            "select_device", "find_profile", "import_realsense", "PRODUCTS"]
