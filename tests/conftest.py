@@ -9,6 +9,14 @@ from pacman_rl.config import load_config
 from pacman_rl.sim.scene import SceneIndex, build_model
 
 
+def pytest_collection_modifyitems(config, items):
+    """The ``long`` tests first, the others in their order: ``-n 2 --dist worksteal`` hands each
+    worker half the list and the idle one then takes from the other's end, so with the long tests
+    at the start the two workers finish within a short test of each other (a long test left for
+    the end ran alone for its whole length)."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)
+
+
 def cpu_config(num_envs: int = 2, *overrides: str):
     """The base config on the CPU with ``num_envs`` worlds and extra ``key=value`` overrides.
 

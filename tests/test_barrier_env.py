@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import cpu_config
 from test_env import _replay
@@ -66,16 +67,35 @@ def _hits_within(env, steps: int) -> torch.Tensor:
     return hit
 
 
-def test_filter_lowers_the_statue_hit_count():
-    """A zero-action robot under +filter is hit by fewer of the 100 seeded throws than the frozen
-    statue, counted over the flights (0.9 s from the reset; the zero-action robot sags and falls
-    later, after about 1.5 s). Long (about 30 s): 100 worlds twice, because the margin is small
-    (94 against 92 hits at the last run) and fewer throws would not tell the two apart."""
+@pytest.mark.long
+def test_the_statue_survives_few_frontal_throws_and_the_filter_is_hit_by_fewer():
+    """The default pose held frozen against the 100 seeded frontal throws: ≈ 4 % survive (SPEC §10;
+    each world's first throw latched as hit, or its ball's live time over without one). A
+    zero-action robot under +filter is hit by fewer of the same throws than the statue, counted over
+    the flights (0.9 s from the reset; the zero-action robot sags and falls later, after about
+    1.5 s). Long (about 30 s): 100 worlds twice (the statue's one run serves both claims), because
+    the margin is small (94 against 92 hits at the last run) and fewer throws would not tell the two
+    apart."""
     n = 100
     throws = seeded_throws(n, seed=0)
     statue = DodgeEnv(cpu_config(n), freeze_robot=True)
     _replay(statue, throws)
-    statue_hits = int(_hits_within(statue, 45).sum())
+    outcome = torch.full((n,), -1)
+    hit_early = torch.zeros(n, dtype=torch.bool)
+    for step in range(90):
+        statue.step(torch.zeros(n, 29))
+        if step < 45:
+            hit_early |= statue.last_hit  # the statue never falls
+        open_ = outcome < 0
+        outcome[open_ & statue.last_hit] = 1
+        outcome[open_ & ~statue.last_hit & statue.last_flight_end] = 0
+        if step >= 45 and (outcome >= 0).all():
+            break
+    assert (outcome >= 0).all()
+    survived = int((outcome == 0).sum())
+    print(f"statue: {survived}/{n} throws survived = {100 * survived / n:.1f} %")
+    assert 0 <= survived <= 15
+    statue_hits = int(hit_early.sum())
     filtered = DodgeEnv(cpu_config(n, "env.barrier=joint_cbf_filter"))
     _replay(filtered, throws)
     filtered_hits = int(_hits_within(filtered, 45).sum())

@@ -219,18 +219,6 @@ def test_ball_at_the_torso_is_a_hit_and_a_wide_throw_is_not():
     assert _outcomes(env).tolist() == [1, 0]
 
 
-def test_statue_survives_few_frontal_throws():
-    """The default pose held frozen against 100 seeded frontal throws (SPEC §10: ≈4 % survive)."""
-    n = 100
-    env = DodgeEnv(cpu_config(n), freeze_robot=True)
-    _replay(env, seeded_throws(n, seed=0))
-    outcome = _outcomes(env)
-    assert (outcome >= 0).all()
-    survived = (outcome == 0).float().mean().item()
-    print(f"statue: {int((outcome == 0).sum())}/{n} throws survived = {100 * survived:.1f} %")
-    assert 0.0 <= survived <= 0.15
-
-
 @pytest.mark.parametrize("perception", ["fixed_camera", "gimbal"])
 def test_captured_warp_graphs_match_python_launches(perception):
     """The recorded CPU launch streams (physics, refresh after resets, render) replay exactly what

@@ -78,6 +78,7 @@ class _Zero(torch.nn.Module):
         return torch.zeros(obs.shape[0], 29) + 0.0 * obs[:, :1]
 
 
+@pytest.mark.long
 def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
     """The grid's refusals, its files, and the same rows from two worker processes. Long (about 45 s
     beside another test): it runs the grid twice, the second time in two fresh worker processes, each

@@ -106,6 +106,7 @@ def test_overrides_accumulate_and_name_themselves():
         load_config("link_cbf_state.yaml", ["env.reference_init=2"])
 
 
+@pytest.mark.long
 def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     """A real SIGINT to ``pacman-train``: it stops after the iteration, saves, and prints a command
     that, pasted as printed (no --config, no --set), continues the same run: its 8 worlds, its
@@ -220,6 +221,7 @@ def test_resume_errors_name_their_source(exported, tmp_path, capsys):
     assert not any((tmp_path / d).exists() for d in "abcde")
 
 
+@pytest.mark.long
 def test_quiet_by_default_and_the_module_lists_its_commands():
     """A fresh ``python -m pacman_rl`` prints no library start-up messages, and lists its commands.
     About 20 s: fresh interpreters are what the test is about (start-up output), so they stay."""
@@ -490,6 +492,7 @@ def test_a_physics_overflow_names_the_flag(tmp_path, capfd):
     assert "please increase" not in out
 
 
+@pytest.mark.long
 def test_ctrl_c_before_training_is_one_line_and_leaves_nothing(tmp_path):
     """A real SIGINT while the environment builds (before the training loop): one line on stderr,
     exit code 130, no traceback, no run directory."""

@@ -649,6 +649,7 @@ def test_the_camera_process_gives_the_newest_frame_at_once_on_the_robots_clock(s
 
 
 @needs_rs
+@pytest.mark.long
 def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
     """A fixed-camera policy with the walk policy, the head camera a software D435i fed each step
     with the simulated robot's own view of the scene (mount ``d435i_trained_pose``): the switch,

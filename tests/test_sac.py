@@ -81,6 +81,7 @@ def _learn(overrides: list[str], env_steps: int) -> float:
     return _episode_return(runner.alg.get_policy())
 
 
+@pytest.mark.long
 def test_sac_learns_a_control_task_that_ppo_does_not_in_the_same_env_steps():
     """10 000 env steps of the point-reach task: SAC's deterministic policy gets within reach of
     the goals, PPO's and random actions do not (measured: SAC −28, PPO −54, random −54, standing

@@ -103,6 +103,7 @@ def test_bad_training_input(tmp_path):
         train("none_state.yaml", TINY, run_dir=str(tmp_path), resume=str(tmp_path / "nope.pt"))
 
 
+@pytest.mark.long
 def test_two_processes_with_gloo(tmp_path):
     """torchrun --nproc_per_node=2 pacman-train … on the CPU: one iteration, rank 0 writes and
     prints alone (the header and the iteration line once, not once per process). torchrun's own
