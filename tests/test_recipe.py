@@ -31,10 +31,15 @@ def _zero(env):
 # ---------------------------------------------------------------------------- 1. the parked ball
 
 
+N_PARKED = 8
+"""Worlds of the parked-ball test (16 before: 1.45 σ near and 0.098 σ far; 8: 1.89 and 0.118, the
+same verdict at half the steps)."""
+
+
 def _in_flight_span(park_offset) -> float:
     """Span (max − min) of the normalised in-flight ball distance ahead, with a normaliser fitted to
     the whole rollout as rsl-rl's observation normaliser is."""
-    env = DodgeEnv(cpu_config(16, "env.throws.interval=[0.8,1.2]", "env.throws.standing_fraction=0.0",
+    env = DodgeEnv(cpu_config(N_PARKED, "env.throws.interval=[0.8,1.2]", "env.throws.standing_fraction=0.0",
                               f"env.throws.park_offset={list(park_offset)}"), freeze_robot=True)
     slot = env.layout["ball_pos_h"]
     samples, live = [], []

@@ -885,7 +885,7 @@ def camera_coverage_line(camera, depth: float = 2.0) -> str:
     line = (f"camera: {camera.name} on mount {camera.mount.name} sees {100 * cov.fraction:.0f} % of the trained "
             f"camera's field of view at {depth:g} m")
     if cov.fraction < 0.5:
-        line += " (the policy sees no ball outside it: README 'Real depth camera')"
+        line += " (the policy sees no ball outside it: docs/camera.md, 'Mounts and coverage')"
     return line
 
 
