@@ -179,7 +179,9 @@ class CameraProcess:
         self.process.join(timeout=1.0)
         if self.process.exitcode is None:
             raise CameraError(f"head camera process: no frame pair within {timeout:g} s")
-        raise CameraError(f"head camera process exited with code {self.process.exitcode} before its first frame pair")
+        raise CameraError(f"head camera process exited with code {self.process.exitcode} before its first frame pair "
+                          "(its error is above; a script that starts one needs an `if __name__ == '__main__':` guard, "
+                          "since the child imports the script's module)")
 
     def _raise_child_error(self) -> None:
         line = "head camera process: exited"
