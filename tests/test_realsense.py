@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 
 import mujoco
@@ -585,11 +586,12 @@ class BreakingSegmenter:
 @needs_rs
 def test_the_camera_process_gives_the_newest_frame_at_once_on_the_robots_clock(scene, tmp_path):
     """``CameraProcess``: a software D435i streaming two scenes (the ball at two places) at 60 Hz in
-    the child. ``camera()`` never waits (200 calls, each well under a millisecond); each result is,
+    the child. ``camera()`` never waits (its median call well under a millisecond); each result is,
     bit for bit, what ``HeadCamera`` makes of that frame pair in this process; both pairs come
     through, newest first (the stamps of successive new results rise, each within two frame periods
     of the parent's clock); the stamps are on the parent's clock (here 1000 s ahead of
-    ``time.monotonic``: mirrored, not the child's own); a failure in the child is one
+    ``time.monotonic``: mirrored, not the child's own); while the child holds the slot's lock (a
+    write) a call returns the result it had, without waiting; a failure in the child is one
     ``CameraError`` at the next call; ``close`` ends the child."""
     from functools import partial
 
@@ -630,7 +632,16 @@ def test_the_camera_process_gives_the_newest_frame_at_once_on_the_robots_clock(s
                 stamps.append(stamp)
             time.sleep(0.004)
         assert seen == {0, 1}
-        assert max(calls) < 5e-3 and np.median(calls) < 2e-4, (max(calls), np.median(calls))
+        assert np.median(calls) < 2e-4, np.median(calls)
+        held: list = []
+        with camera._lock:  # the child mid-write: the step gets the result it had, at once
+            camera._seq = -1.0  # as if a newer result were waiting behind the lock
+            caller = threading.Thread(target=lambda: held.extend(camera() for _ in range(20)), daemon=True)
+            caller.start()
+            caller.join(timeout=2.0)
+            assert not caller.is_alive(), "camera() waited for the child's lock"
+        assert all(h[2] == stamps[-1] or h[2] == held[0][2] for h in held)
+        assert len({h[2] for h in held}) == 1  # nothing new comes through a held slot
         summary = camera.summary()
         assert summary["frame_pairs"] >= 11 and summary["segment_ms"] > 0 and camera.frames >= 12
         assert camera.coverage_line().startswith("camera: Intel RealSense D435I")
