@@ -377,13 +377,13 @@ CELLS = ["none_state", "link_cbf_state", "joint_cbf_state", "none_fixedcam", "li
 
 @pytest.mark.parametrize("cell", CELLS)
 def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys, monkeypatch):
-    """A CPU smoke run of each grid cell (16 worlds, 2 iterations): the console (of a wide terminal:
+    """A CPU smoke run of each grid cell (8 worlds, 2 iterations): the console (of a wide terminal:
     nothing left out) and ``curve.csv`` carry the learning-curve fields; the std floor and the
     random episode start are in force."""
     from pacman_rl.rl.train import CURVE_FIELDS, train
 
     monkeypatch.setenv("COLUMNS", "250")
-    train(f"{cell}.yaml", [*TINY, "env.num_envs=16", "train.ppo.num_steps_per_env=24", "train.max_iterations=2",
+    train(f"{cell}.yaml", [*TINY, "env.num_envs=8", "train.ppo.num_steps_per_env=24", "train.max_iterations=2",
                            "env.throws.interval=[0.2,0.3]"], run_dir=str(tmp_path))
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iteration ")]
     assert [line.split()[1] for line in lines] == ["1/2", "2/2"]  # one line per iteration
@@ -391,10 +391,10 @@ def test_every_cell_trains_and_prints_its_learning_curve(cell, tmp_path, capsys,
     assert any(re.search(r"success \S+% hit \S+% fall \S+% of \d+ throws", line) for line in lines)
     rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
     assert [int(r["iteration"]) for r in rows] == [1, 2] and tuple(rows[0]) == CURVE_FIELDS
-    assert int(rows[1]["env_steps"]) == 2 * 16 * 24
+    assert int(rows[1]["env_steps"]) == 2 * 8 * 24
     assert sum(float(r["throws_resolved"]) for r in rows) > 0
     ckpt = torch.load(tmp_path / "latest.pt", weights_only=False)
-    assert ckpt["counters"]["env_steps"] == 2 * 16 * 24
+    assert ckpt["counters"]["env_steps"] == 2 * 8 * 24
 
 
 def test_std_floor_and_random_episode_start():
