@@ -36,15 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from pacman_rl.deploy.realsense import (
-    STAT_FIELDS,
-    CameraError,
-    HeadCamera,
-    camera_coverage,
-    camera_coverage_line,
-    camera_summary,
-)
-from pacman_rl.deploy.reprojection import MOUNTS, CameraMount, Coverage, TrainedCamera
+from pacman_rl.deploy.realsense import STAT_FIELDS, CameraError, HeadCamera, _HeadCameraView
+from pacman_rl.deploy.reprojection import MOUNTS, CameraMount, TrainedCamera
 from pacman_rl.deploy.segmenter import BallSegmenter
 
 # the slot's header (float64): what the child writes, what the parent mirrors, and the stop flag
@@ -100,7 +93,7 @@ def _camera_main(opener, meta_depth, mount, segmenter, factor, oversample, mirro
         conn.close()
 
 
-class CameraProcess:
+class CameraProcess(_HeadCameraView):
     """A ``HeadCamera`` in a process of its own; ``camera()`` → (depth (H', W') m, ball mask, stamp s)
     as ``HeadCamera`` gives it, the newest finished result at once (see the module's docstring).
 
@@ -212,38 +205,15 @@ class CameraProcess:
             self._last = (depth, np.isfinite(depth), stamp)
         return self._last
 
-    @property
-    def totals(self) -> np.ndarray:
+    def totals_now(self) -> np.ndarray:
         """The child's running totals (``STAT_FIELDS``), as of its last result."""
         with self._lock:
             return self._hdr[_STATS:_HEADER].copy()
 
-    def summary(self) -> dict[str, float]:
-        """``camera_summary`` of the child's totals."""
-        return camera_summary(self.totals)
-
     @property
     def frames(self) -> int:
         """Frame pairs processed (the first, read at start, included)."""
-        return int(self.totals[0]) + 1
-
-    @property
-    def frame_rate(self) -> float:
-        """Frame pairs processed per second of capture time (0 before two)."""
-        return self.summary()["frame_rate_hz"]
-
-    def mean_timings(self) -> dict[str, float]:
-        """Each stage's mean time per frame pair in the child, ms."""
-        summary = self.summary()
-        return {key: summary[key] for key in STAT_FIELDS[5:]}
-
-    def coverage(self, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
-        """As ``HeadCamera.coverage``."""
-        return camera_coverage(self, depths, min_range)
-
-    def coverage_line(self, depth: float = 2.0) -> str:
-        """As ``HeadCamera.coverage_line``."""
-        return camera_coverage_line(self, depth)
+        return int(self.totals_now()[0]) + 1
 
     def close(self) -> None:
         """Stop the child (it closes the camera) and wait for it (idempotent)."""

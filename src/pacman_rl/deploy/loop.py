@@ -109,9 +109,10 @@ def constant_command(vx: float, vy: float, wz: float):
 
 def spin_sleep(seconds: float) -> None:
     """Wait ``seconds`` without sleeping (a busy wait on ``time.perf_counter``): the control core stays
-    awake between steps. A step after a real sleep starts on a core the OS has let idle, with cold
-    caches (on this repository's 2-core VM it then costs 2.3×, ``bench_deploy.py --wait``). For a
-    loop on a core of its own (``taskset``/``isolcpus``), as real-time control loops run."""
+    awake between steps, for a loop on a core of its own (``taskset``/``isolcpus``), as real-time
+    control loops run. A step after a real sleep starts on a core the OS has let idle, with cold
+    caches: on this repository's 2-core VM it costs 2.2× a step run right after the last, and the
+    busy wait did not bring that back there (``bench_deploy.py --wait spin``: 5.16 against 5.09 ms)."""
     end = time.perf_counter() + seconds
     while time.perf_counter() < end:
         pass

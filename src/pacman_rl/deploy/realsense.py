@@ -720,7 +720,32 @@ def camera_summary(totals: np.ndarray) -> dict[str, float]:
     return out
 
 
-class HeadCamera:
+class _HeadCameraView:
+    """What ``HeadCamera`` and ``CameraProcess`` give beside their frames, from ``totals_now()`` (a copy of
+    the running totals) and ``name``, ``trained``, ``mount``, ``calibration``."""
+
+    def summary(self) -> dict[str, float]:
+        """``camera_summary`` of the totals so far."""
+        return camera_summary(self.totals_now())
+
+    def coverage(self, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
+        """Which part of the trained field of view this camera's depth and RGB both see (its own
+        calibration, this mount), at planar depths ``depths`` m."""
+        depth, color, d2c = self.calibration
+        return field_coverage(self.trained, [(depth, self.mount, (np.eye(3), np.zeros(3))), (color, self.mount, d2c)],
+                              depths, min_range)
+
+    def coverage_line(self, depth: float = 2.0) -> str:
+        """One line for the console: how much of the trained view this camera covers at ``depth`` m."""
+        cov = self.coverage((depth,))[0]
+        line = (f"camera: {self.name} on mount {self.mount.name} sees {100 * cov.fraction:.0f} % of the trained "
+                f"camera's field of view at {depth:g} m")
+        if cov.fraction < 0.5:
+            line += " (the policy sees no ball outside it: docs/camera.md, 'Mounts and coverage')"
+        return line
+
+
+class HeadCamera(_HeadCameraView):
     """The G1's head camera as the deploy loop takes it: ``camera()`` → (depth (H', W') m, ball mask
     (H', W') bool, stamp s), the image of the camera the policy was trained with.
 
@@ -815,24 +840,10 @@ class HeadCamera:
                 t[k] += self.timings.get(key, 0.0)
         return result
 
-    def summary(self) -> dict[str, float]:
-        """``camera_summary`` of the totals so far."""
+    def totals_now(self) -> np.ndarray:
+        """A copy of ``totals``."""
         with self._lock:
-            return camera_summary(self.totals.copy())
-
-    @property
-    def frame_rate(self) -> float:
-        """Frame pairs processed per second of capture time (0 before two)."""
-        return self.summary()["frame_rate_hz"]
-
-    def coverage(self, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
-        """Which part of the trained field of view this camera's depth and RGB both see (its own
-        calibration, this mount), at planar depths ``depths`` m."""
-        return camera_coverage(self, depths, min_range)
-
-    def coverage_line(self, depth: float = 2.0) -> str:
-        """One line for the console: how much of the trained view this camera covers at ``depth`` m."""
-        return camera_coverage_line(self, depth)
+            return self.totals.copy()
 
     def _process(self, frame: RealSenseFrame):
         t0 = time.perf_counter()
@@ -859,34 +870,12 @@ class HeadCamera:
         self.poll()
         return self._last
 
-    def mean_timings(self) -> dict[str, float]:
-        """Each stage's mean time per frame pair processed after the first, ms."""
-        summary = self.summary()
-        return {key: summary[key] for key in STAT_FIELDS[5:]}
-
     def close(self) -> None:
         """Stop the thread (if any), then the camera."""
         self._stop.set()
         if self.thread is not None:
             self.thread.join(timeout=2.0)
         self.source.close()
-
-
-def camera_coverage(camera, depths=(1.0, 2.0, 3.0), min_range: float = 0.3) -> list[Coverage]:
-    """``HeadCamera.coverage`` of any head camera with ``trained``, ``mount`` and ``calibration``."""
-    depth, color, d2c = camera.calibration
-    return field_coverage(camera.trained, [(depth, camera.mount, (np.eye(3), np.zeros(3))),
-                                           (color, camera.mount, d2c)], depths, min_range)
-
-
-def camera_coverage_line(camera, depth: float = 2.0) -> str:
-    """``HeadCamera.coverage_line`` of any head camera with ``name`` and what ``camera_coverage`` needs."""
-    cov = camera_coverage(camera, (depth,))[0]
-    line = (f"camera: {camera.name} on mount {camera.mount.name} sees {100 * cov.fraction:.0f} % of the trained "
-            f"camera's field of view at {depth:g} m")
-    if cov.fraction < 0.5:
-        line += " (the policy sees no ball outside it: docs/camera.md, 'Mounts and coverage')"
-    return line
 
 
 __all__ = ["CameraError", "RealSenseMode", "RealSenseCamera", "RealSenseFrame", "SoftwareD435", "SoftwarePlayback",
