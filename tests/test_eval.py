@@ -249,6 +249,11 @@ def test_camera_perturbations_parse_and_map_onto_the_trained_camera():
     assert abs(float(sets["sim.camera_fovy"]) - 51.3) < 1e-9 and float(sets["sim.camera_pitch"]) == 20.0
     sets = dict(s.split("=", 1) for s in perturbation_overrides("z", 2.0, meta))
     assert sets["sim.camera_offset"] == "[0.0,0.0,0.02]"
+    assert parse_perturbations(["occluders=visual"]) == {"occluders": ["visual"]}
+    with pytest.raises(ValueError, match="among collision, visual"):
+        parse_perturbations(["occluders=glass"])
+    sets = dict(s.split("=", 1) for s in perturbation_overrides("occluders", "visual", meta))
+    assert sets["env.camera.occluders"] == "visual" and float(sets["sim.camera_pitch"]) == 20.0
     with pytest.raises(SystemExit) as exit_:
         cli.eval_main(["--policy", "statue", "--camera-perturb", "pitch=3", "--throws", "2", "--device", "cpu"])
     assert exit_.value.code == 2

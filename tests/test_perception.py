@@ -161,6 +161,53 @@ def test_own_arm_hides_the_ball():
     assert (_frame(perc)[0] < 5.0).any()
 
 
+def test_the_visual_meshes_hide_the_ball_as_cpu_mujoco_traces_them():
+    """env.camera.occluders=visual: the robot's meshes, not its capsules, hide the ball. With the
+    right arm raised and the ball 2 m out beside the hand, the meshes hide other pixels than the
+    capsules do, and each frame is the one CPU MuJoCo's ray caster (the deploy robot) gives with
+    the same geom groups, pixel for pixel. A camera that swaps occluders per world reads each
+    world's frame from its own set."""
+    import mujoco
+    import warp as wp
+
+    from pacman_rl.deploy.mujoco_backend import MujocoBackend
+    from pacman_rl.envs.perception import DepthCamera
+
+    collision, _ = _camera(2, supersample=4)
+    visual, _ = _camera(2, supersample=4, occluders="visual")
+    sim = collision.sim
+    _arm_pose(collision, raised=True)
+    _arm_pose(visual, raised=True)
+    hand = int(np.flatnonzero([sim.mj_model.geom(i).name == "right_hand_collision"
+                               for i in range(sim.mj_model.ngeom)])[0])
+    cam, _ = _cam_pose(sim)
+    hand_pos = wp.to_torch(sim.data.geom_xpos)[0, hand].double()
+    ahead = cam + 2.0 * (hand_pos - cam) / (hand_pos - cam).norm()
+    beside = torch.tensor([0.0, 0.15, 0.0], dtype=torch.float64)
+    frames = {}
+    for name, perc in (("collision", collision), ("visual", visual)):
+        robot = MujocoBackend(occluders=name)
+        robot.model.geom_size[robot.index.ball_geom, 0] = RADIUS
+        for side in (-2, 1, 2):
+            _place_ball(perc.sim, (ahead + side * beside).expand(2, 3))
+            got = perc.camera.render_full()[0].numpy()
+            robot.data.qpos[:] = perc.sim.qpos[0].double().numpy()
+            mujoco.mj_forward(robot.model, robot.data)
+            depth, mask = robot.camera()
+            np.testing.assert_array_equal(got < 5.0, mask, err_msg=f"{name}, ball {side} × 15 cm beside the hand")
+            np.testing.assert_allclose(got[mask], depth[mask], atol=1e-4)
+            frames[name, side] = got < 5.0
+    assert sum(frames["visual", s].sum() for s in (-2, 1, 2)) >= 10, "the meshes should show the ball somewhere"
+    assert any((frames["visual", s] != frames["collision", s]).any() for s in (-2, 1, 2)), \
+        "the meshes are not the capsules: some pixel should differ"
+    swapping = DepthCamera(sim, dataclasses.replace(collision.cfg, randomize=True, occluder_swap_fraction=0.5),
+                           graph_key="swap")
+    swapping.swapped.copy_(torch.tensor([1, 0], dtype=torch.int32))
+    both = swapping.render_full() < 5.0  # (the ball is still at the last side, 2 × 15 cm)
+    assert torch.equal(both[0], torch.from_numpy(frames["visual", 2]))
+    assert torch.equal(both[1], torch.from_numpy(frames["collision", 2]))
+
+
 def test_stack_holds_frames_0_3_8_18_steps_ago():
     """A ball approaching along the ray of pixel (4, 7) at 5 m/s (0.1 m per control step)."""
     perc, cfg = _camera(2)
@@ -268,7 +315,8 @@ def test_a_randomised_camera_is_drawn_per_world_from_the_seed_and_off_in_evaluat
     bounds, the same draws from the same seed, new ones at a reset, none in evaluation; the renders
     follow: one ball, different pixels in different worlds."""
     sets = ("env.perception=fixed_camera", "env.camera.mount_position_noise=0.02",
-            "env.camera.mount_angle_noise=3.0", "env.camera.fovy_noise=0.05", "env.throws.standing_fraction=1.0",
+            "env.camera.mount_angle_noise=3.0", "env.camera.fovy_noise=0.05", "env.camera.occluder_swap_fraction=0.5",
+            "env.throws.standing_fraction=1.0",
             "env.reset_yaw=false", "env.reset_joint_noise=0.0", "env.reference_init=0.0")
     env = DodgeEnv(cpu_config(6, *sets, "seed=5"), freeze_robot=True)
     twin = DodgeEnv(cpu_config(6, *sets, "seed=5"), freeze_robot=True)
@@ -284,9 +332,15 @@ def test_a_randomised_camera_is_drawn_per_world_from_the_seed_and_off_in_evaluat
     q0 = torch.tensor(nominal.cam_quat[cam], dtype=torch.float32)
     turned = torch.rad2deg(2 * torch.acos((sim.cam_quat[:, cam] @ q0).abs().clamp(max=1.0)))
     assert turned.max() <= math.sqrt(3) * 3.0 + 1e-3 and turned.min() > 0.1
+    swapped = env.perception.camera.swapped
+    assert torch.equal(swapped, twin.perception.camera.swapped) and 0 < int(swapped.sum()) < 6
     before = sim.cam_pos.clone()
-    env._reset(torch.tensor([True, False, False, False, False, False]))
+    swaps = [swapped.clone()]
+    for _ in range(6):  # a reset draws world 0's occluders again, and only world 0's
+        env._reset(torch.tensor([True, False, False, False, False, False]))
+        swaps.append(swapped.clone())
     assert not torch.equal(sim.cam_pos[0], before[0]) and torch.equal(sim.cam_pos[1:], before[1:])
+    assert len({int(s[0]) for s in swaps}) == 2 and all(torch.equal(s[1:], swaps[0][1:]) for s in swaps)
     # the render follows each world's camera: one ball on world 0's optical axis, six images
     sim.forward()
     axis = sim.cam_xmat[0, cam].reshape(3, 3) @ torch.tensor([0.0, 0.0, -1.0])
@@ -297,8 +351,9 @@ def test_a_randomised_camera_is_drawn_per_world_from_the_seed_and_off_in_evaluat
     assert len({tuple((f < 5.0).flatten().nonzero().flatten().tolist()) for f in frames}) > 1
     from pacman_rl.eval.trials import PolicyAdapter, eval_config
 
-    ev = eval_config(PolicyAdapter("statue", "fixed_camera"), 2, "cpu", 0, list(sets[1:4]))
-    assert not ev.env.camera.randomize and not DodgeEnv(ev, freeze_robot=True).sim.camera_per_world
+    ev = eval_config(PolicyAdapter("statue", "fixed_camera"), 2, "cpu", 0, list(sets[1:5]))
+    off = DodgeEnv(ev, freeze_robot=True)
+    assert not ev.env.camera.randomize and not off.sim.camera_per_world and not off.perception.camera.swaps
 
 
 def test_a_pitched_camera_moves_the_ball_in_the_image_as_its_geometry_says():

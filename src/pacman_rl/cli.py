@@ -248,7 +248,8 @@ def eval_main(argv=None) -> None:
                          "depth (tracker); default: the one it was trained with (policy.json)")
     ap.add_argument("--camera-perturb", nargs="+", default=None, metavar="AXIS=V1,V2,...",
                     help="a camera policy under fixed camera perturbations, one axis at a time, on the reset "
-                         "regime's throws: pitch / yaw / roll (degrees), fovy (%%), x / y / z (cm on the mount), e.g. "
+                         "regime's throws: pitch / yaw / roll (degrees), fovy (%%), x / y / z (cm on the mount), "
+                         "occluders (collision or visual: the robot's capsules or meshes hide the ball), e.g. "
                          "pitch=-3,0,3 fovy=-5,0,5; writes camera_sweep.md / .csv / .png to --out")
     ap.add_argument("--camera-noise", default="off", choices=["off", "train", "both"],
                     help="a camera policy's depth: clean (off, the paper's benchmark) or with the training's "

@@ -165,6 +165,14 @@ class PerceptionCfg:
     fovy_noise: float = 0.0
     """… its vertical field of view uniform within ± this fraction of ``sim.camera_fovy`` (0: off;
     e.g. 0.05 for other intrinsics). Renders with rays computed per world (no precomputed rays)."""
+    occluders: Literal["collision", "visual"] = "collision"
+    """What of the robot hides the ball from the camera: its collision capsules (geom group 3: the
+    paper's simulator, and every policy trained here so far) or its visual meshes (group 2: what a
+    real camera sees, and what the paper authors' renderer traces). Holds in training and
+    evaluation (``pacman-eval --camera-perturb occluders=visual`` evaluates under the other)."""
+    occluder_swap_fraction: float = 0.0
+    """Randomised occluders, per world and episode (training; with ``randomize``): this share of
+    worlds traces the other set of ``occluders`` (0: off). The camera then renders twice a step."""
     clutter_fraction: float = 0.6
     """Share of worlds whose frames carry clutter (false segments) for the episode (SPEC §5)."""
     clutter_blobs: int = 3
@@ -1003,6 +1011,7 @@ def _check_ranges(cfg: Config, source_of) -> None:
         ("env.camera.mount_position_noise", env.camera.mount_position_noise >= 0 and env.camera.mount_angle_noise >= 0
          and 0 <= env.camera.fovy_noise < 1, "must be ≥ 0, as must mount_angle_noise, and fovy_noise in [0, 1)"),
         ("env.camera.clutter_chance", 0 <= env.camera.clutter_chance <= 1, unit),
+        ("env.camera.occluder_swap_fraction", 0 <= env.camera.occluder_swap_fraction <= 1, unit),
         ("env.camera.clutter_half_size", 0 < env.camera.clutter_half_size[0] <= env.camera.clutter_half_size[1],
          "must be a pair 0 < low ≤ high (fractions of the frame)"),
         ("env.camera.clutter_lateral_bound", env.camera.clutter_lateral_bound >= 0

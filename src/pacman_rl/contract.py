@@ -231,7 +231,7 @@ def policy_metadata(cfg: Config, layout: dict, obs_dim: int, iterations: int) ->
         "frame_offsets": list(cam.frame_offsets),
         "depth": {"width": 16, "height": 9, "near": cam.near, "far": cam.far, "fovy": cfg.sim.camera_fovy,
                   "pitch": cfg.sim.camera_pitch, "supersample": cam.supersample,
-                  "pool_percentile": cam.pool_percentile},
+                  "pool_percentile": cam.pool_percentile, "occluders": cam.occluders},
         "joint_names": list(g1.JOINT_NAMES),
         "default_joint_pos": g1.DEFAULT_JOINT_POS.tolist(),
         "action_scale": g1.ACTION_SCALE.tolist(),

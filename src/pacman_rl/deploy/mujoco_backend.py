@@ -41,7 +41,7 @@ from pacman_rl.envs.launcher import Throws, launch_state
 from pacman_rl.envs.rewards import fall_state
 from pacman_rl.robot import g1
 from pacman_rl.rotations import projected_gravity
-from pacman_rl.sim.scene import BALL_GROUP, BALL_PARK, ROBOT_COLLISION_GROUP, SceneIndex, build_model, default_qpos
+from pacman_rl.sim.scene import BALL_GROUP, BALL_PARK, OCCLUDER_GROUPS, SceneIndex, build_model, default_qpos
 
 
 def ray_cast_rgbd(model, data, pos_w, rot_w: np.ndarray, pinhole, groups: np.ndarray | None = None,
@@ -87,15 +87,18 @@ def mount_views(model, data, body: int, mount, depth_pinhole, color_pinhole, dep
 class MujocoBackend(RobotBackend):
     """A G1 in CPU MuJoCo with a ray-cast depth camera, a gimbal (``gimbal=True``) aimed by the
     oracle or the tracker (``gimbal_aim``; ``estimator_cfg``, ``tracker_cfg``: the tracker's
-    estimator and aim) and a seeded ball thrower. A thrown ball is live for ``ThrowCfg.max_flight``
-    s, as in training: any contact with the robot meanwhile is a hit, also after a bounce; then it
-    is parked."""
+    estimator and aim) and a seeded ball thrower. The camera sees the ball past the robot's
+    collision capsules or its visual meshes (``occluders``, as ``env.camera.occluders``). A thrown
+    ball is live for ``ThrowCfg.max_flight`` s, as in training: any contact with the robot
+    meanwhile is a hit, also after a bounce; then it is parked."""
 
     name = "the MuJoCo robot"
 
     def __init__(self, sim_cfg: SimCfg | None = None, image_size: tuple[int, int] = (64, 36), gimbal: bool = False,
                  gimbal_aim: str = "oracle", estimator_cfg: EstimatorCfg | None = None,
-                 tracker_cfg: TrackerCfg | None = None):
+                 tracker_cfg: TrackerCfg | None = None, occluders: str = "collision"):
+        if occluders not in OCCLUDER_GROUPS:
+            raise ValueError(f"occluders {occluders!r}: expected collision or visual")
         if gimbal_aim not in ("oracle", "tracker"):
             raise ValueError(f"gimbal aim {gimbal_aim!r}: expected oracle or tracker")
         if gimbal_aim == "tracker" and not gimbal:
@@ -117,7 +120,7 @@ class MujocoBackend(RobotBackend):
         self.control_dt = self.cfg.timestep * self.cfg.substeps
         self._rays = self._camera_rays()
         self._groups = np.zeros(6, dtype=np.uint8)
-        self._groups[[BALL_GROUP, ROBOT_COLLISION_GROUP]] = 1
+        self._groups[[BALL_GROUP, OCCLUDER_GROUPS[occluders]]] = 1
         self.ball_in_flight = False
         self._torso = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, g1.TORSO_BODY)
         self.gimbal_aim = gimbal_aim

@@ -619,6 +619,8 @@ class DodgeEnv(VecEnv):
             s.masked_fill_(mask, 0.0)
         self.launcher.reset(mask)
         self.perception.perturb_camera(mask)
+        if self.ball_source.estimator is not None:  # the estimator's own camera: its occluders too
+            self.ball_source.camera.draw_occluders(mask, self.ball_source.gen)
         thrown_at = ~self.launcher.standing
         if self.walk_policies:
             u = torch.rand(n, 3, generator=self.gen, device=dev)

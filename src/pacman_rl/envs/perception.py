@@ -34,7 +34,7 @@ from pacman_rl.contract import (
 from pacman_rl.robot import g1
 from pacman_rl.rotations import quat_mul
 from pacman_rl.sim.batched import BatchedSim
-from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, ROBOT_COLLISION_GROUP
+from pacman_rl.sim.scene import BALL_GROUP, CAMERA_MOUNT_POS, HEAD_CAMERA, OCCLUDER_GROUPS
 
 
 @wp.kernel
@@ -42,14 +42,22 @@ def _mask_ball_depth(
     depth_data: wp.array2d(dtype=float),
     seg_data: wp.array2d(dtype=wp.vec2i),
     offset: int,
+    swap_depth: wp.array2d(dtype=float),
+    swap_seg: wp.array2d(dtype=wp.vec2i),
+    swap_offset: int,
+    swap: wp.array(dtype=wp.int32),
     ball_geom: int,
     far: float,
     out: wp.array2d(dtype=float),
 ):
-    """Keep the planar depth of rays whose first hit is the ball geom; the far plane elsewhere."""
+    """Keep the planar depth of rays whose first hit is the ball geom; the far plane elsewhere. A
+    world with ``swap`` set reads the render traced against the other occluders."""
     w, p = wp.tid()
     s = seg_data[w, offset + p]
     d = depth_data[w, offset + p]
+    if swap[w] != 0:
+        s = swap_seg[w, swap_offset + p]
+        d = swap_depth[w, swap_offset + p]
     if s[0] == ball_geom and s[1] == int(mujoco.mjtObj.mjOBJ_GEOM.value) and d > 0.0:
         out[w, p] = d
     else:
@@ -204,8 +212,11 @@ class FrameStack:
 class DepthCamera:
     """The head camera of every world, rendered by MuJoCo-Warp's ray tracer as masked depth.
 
-    Only the ball's group and the robot's collision group are traced: the robot's own limbs occlude
-    the ball, and segmentation (not depth alone) decides which pixels are ball.
+    Only the ball's group and one of the robot's groups (``cfg.occluders``: its collision capsules
+    or its visual meshes) are traced: the robot's own limbs occlude the ball, and segmentation (not
+    depth alone) decides which pixels are ball. With ``cfg.occluder_swap_fraction`` (and
+    ``randomize``) a second render context traces the other group, and ``draw_occluders`` picks,
+    per world and episode, which one the world's frame comes from.
     """
 
     def __init__(self, sim: BatchedSim, cfg: PerceptionCfg, graph_key: str = "render"):
@@ -215,22 +226,45 @@ class DepthCamera:
         """The name of this camera's captured launch sequence (one per render context)."""
         k = cfg.supersample
         self.width, self.height = FRAME_W * k, FRAME_H * k
+        other = "visual" if cfg.occluders == "collision" else "collision"
+        self.swaps = cfg.randomize and cfg.occluder_swap_fraction > 0
+        """Some worlds trace the other occluders (a second render context)."""
         with wp.ScopedDevice(sim.wp_device):
-            self.rc = mjw.create_render_context(
-                sim.mj_model, nworld=sim.num_worlds, cam_res=(self.width, self.height), render_rgb=False,
-                render_depth=True, render_seg=True, enabled_geom_groups=[BALL_GROUP, ROBOT_COLLISION_GROUP],
-                cam_active=[HEAD_CAMERA], use_textures=False, use_shadows=False,
-                use_precomputed_rays=not sim.camera_per_world)  # per-world fields of view: rays per world
+            self.rc = self._context(cfg.occluders)
+            self.rc_swap = self._context(other) if self.swaps else self.rc
             self._offset = int(self.rc.depth_adr.numpy()[0])
+            self._swap_offset = int(self.rc_swap.depth_adr.numpy()[0])
+            self._swap = wp.zeros(sim.num_worlds, dtype=wp.int32)
             self._masked = wp.zeros((sim.num_worlds, self.width * self.height), dtype=float)
+        self.swapped = wp.to_torch(self._swap)
+        """(N,) int32, 1 where the world's frame traces the other occluders this episode."""
         self.masked = wp.to_torch(self._masked)  # (N, H·W) metres, far where no ball
+
+    def _context(self, occluders: str):
+        sim = self.sim
+        return mjw.create_render_context(
+            sim.mj_model, nworld=sim.num_worlds, cam_res=(self.width, self.height), render_rgb=False,
+            render_depth=True, render_seg=True, enabled_geom_groups=[BALL_GROUP, OCCLUDER_GROUPS[occluders]],
+            cam_active=[HEAD_CAMERA], use_textures=False, use_shadows=False,
+            use_precomputed_rays=not sim.camera_per_world)  # per-world fields of view: rays per world
+
+    def draw_occluders(self, mask: torch.Tensor, gen: torch.Generator) -> None:
+        """The worlds of ``mask`` (N,) draw which occluders they trace this episode (with
+        ``swaps``; a no-op otherwise, drawing nothing from ``gen``)."""
+        if not self.swaps:
+            return
+        u = torch.rand(self.sim.num_worlds, generator=gen, device=self.sim.torch_device)
+        draw = (u < self.cfg.occluder_swap_fraction).to(torch.int32)
+        self.swapped.copy_(torch.where(mask, draw, self.swapped))
 
     def _render(self) -> None:
         sim = self.sim
-        mjw.refit_bvh(sim.model, sim.data, self.rc)
-        mjw.render(sim.model, sim.data, self.rc)
+        for rc in {id(self.rc): self.rc, id(self.rc_swap): self.rc_swap}.values():
+            mjw.refit_bvh(sim.model, sim.data, rc)
+            mjw.render(sim.model, sim.data, rc)
         wp.launch(_mask_ball_depth, dim=(sim.num_worlds, self.width * self.height),
-                  inputs=[self.rc.depth_data, self.rc.seg_data, self._offset, sim.index.ball_geom,
+                  inputs=[self.rc.depth_data, self.rc.seg_data, self._offset, self.rc_swap.depth_data,
+                          self.rc_swap.seg_data, self._swap_offset, self._swap, sim.index.ball_geom,
                           self.cfg.far, self._masked])
 
     def render_full(self) -> torch.Tensor:
@@ -292,7 +326,10 @@ class Perception:
         """A new camera in the worlds of ``mask`` (N,) (an episode's start; ``camera_randomized``):
         its position on the mount within ± ``mount_position_noise`` per axis, its orientation turned
         about the mount's x, y and z by up to ± ``mount_angle_noise``, its field of view within
-        ± ``fovy_noise`` of the trained one. Write before the kinematics that place the camera."""
+        ± ``fovy_noise`` of the trained one; and which occluders the world traces
+        (``occluder_swap_fraction``). Write before the kinematics that place the camera."""
+        if self.uses_camera:
+            self.camera.draw_occluders(mask, self.gen)
         if not self.camera_randomized:
             return
         c, sim, n = self.cfg, self.sim, self.sim.num_worlds

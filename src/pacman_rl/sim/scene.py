@@ -25,8 +25,12 @@ HEAD_CAMERA = "head_camera"
 GIMBAL_JOINT = "gimbal_pitch"
 CAMERA_MOUNT_POS = g1.CAMERA_MOUNT_POS
 BALL_GROUP = 1
-"""Geom group of the ball (the renderer traces this group and the robot's collision group)."""
+"""Geom group of the ball (the renderer traces this group and one of the robot's, ``env.camera.occluders``)."""
 ROBOT_COLLISION_GROUP = 3
+ROBOT_VISUAL_GROUP = 2
+"""Geom group of the robot's visual meshes (the G1 MJCF's ``visual`` class)."""
+OCCLUDER_GROUPS = {"collision": ROBOT_COLLISION_GROUP, "visual": ROBOT_VISUAL_GROUP}
+"""The robot's geom group that each ``env.camera.occluders`` traces (beside the ball's)."""
 BALL_MAX_RADIUS = 0.125
 """The compiled ball radius: the largest drawn, so the broadphase bounds cover every world's ball."""
 SCENE_EXTENT = 3.5
