@@ -290,3 +290,22 @@ def test_the_grid_gives_camera_cells_clean_and_noisy_side_by_side(tmp_path, monk
     md = (tmp_path / "out" / "results.md").read_text().splitlines()
     at = [i for i, line in enumerate(md) if line.startswith("| reset | fixed_camera")]
     assert len(at) == 2 and md[at[1]].startswith("| reset | fixed_camera (noisy depth) |") and at[1] == at[0] + 1
+
+
+def test_the_noise_ablation_turns_off_all_but_one_knob_at_a_time():
+    """scripts/camera_noise_ablation.py: clean, all the noise, each knob alone (every other knob's
+    fields at 0, its own untouched), all but the clutter; every field names a real config key."""
+    import runpy
+
+    from pacman_rl import PROJECT_ROOT
+
+    script = runpy.run_path(str(PROJECT_ROOT / "scripts" / "camera_noise_ablation.py"))
+    knobs, cases = script["KNOBS"], script["cases"]()
+    assert [c[0] for c in cases[:2]] == ["clean", "all of the training's noise"] and cases[0][1] == "off"
+    for name, fields in knobs.items():
+        _, noise, sets = next(c for c in cases if c[0] == f"{name} alone")
+        zeroed = {s.split("=")[0] for s in sets}
+        assert noise == "train" and not zeroed & set(fields)
+        assert zeroed == {f for k, fs in knobs.items() if k != name for f in fs}
+        load_config("link_cbf_fixedcam.yaml", sets)  # every key exists
+    assert cases[-1][2] == ["env.camera.clutter_fraction=0.0"]

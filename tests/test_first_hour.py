@@ -588,6 +588,8 @@ def test_the_scripts_fail_in_one_line_naming_their_own_flags(tmp_path, capsys, m
              ("bench_estimator.py", ["--throws", "-1"], "error: argument --throws: must be ≥ 1, got -1"),
              ("bench_tracker.py", ["--throws", "0"], "error: argument --throws: must be ≥ 1, got 0"),
              ("camera_coverage.py", ["--fovy", "200"], "error: argument --fovy: must be below 180 degrees, got 200"),
+             ("camera_noise_ablation.py", ["--policy", "statue"],
+              "error: --policy statue: a camera policy's export is needed (the noise is the camera's)"),
              ("show_depth.py", ["--steps", "0"], "error: argument --steps: must be ≥ 1, got 0"),
              ("plot_curves.py", [str(tmp_path / "curve.csv"), "--out", str(tmp_path / "c.png")],
               f"error: curve not found: {tmp_path / 'curve.csv'}"),

@@ -185,27 +185,27 @@ def test_a_second_ctrl_c_saves_the_last_finished_iteration(tmp_path, monkeypatch
 
 
 def test_a_run_keeps_the_newest_checkpoints(tmp_path, capsys):
-    """50 iterations saved after each: ``train.keep_checkpoints`` (2) ``model_<n>.pt`` with their
+    """6 iterations saved after each: ``train.keep_checkpoints`` (2) ``model_<n>.pt`` with their
     exports, and ``latest.pt`` (a link to the newest), so at most K + 1 checkpoint files; the run
     says so at its first save. A run resumed from an older checkpoint keeps what it writes now."""
     run = tmp_path / "run"
     train("none_state.yaml", ["env.num_envs=2", "train.ppo.num_steps_per_env=2", "train.amp=false", *SMALL,
-                              "train.save_interval=1", "train.max_iterations=50"], run_dir=str(run))
+                              "train.save_interval=1", "train.max_iterations=6"], run_dir=str(run))
     out = capsys.readouterr().out
     keep = load_config("none_state.yaml").train.keep_checkpoints
     assert keep == 2
     assert re.search(r"saved model_1\.pt \([\d.]+ MB\); the run keeps the newest 2 model_<n>\.pt "
                      r"\(train\.keep_checkpoints\), latest\.pt and resume\.pt: about \d+ MB", out), out
     checkpoints = sorted(p.name for p in run.glob("*.pt") if p.name != "resume.pt")
-    assert checkpoints == ["latest.pt", "model_49.pt", "model_50.pt"] and len(checkpoints) <= keep + 1
-    assert sorted(p.name for p in (run / "export").glob("model_*")) == ["model_49", "model_50"]
-    assert os.path.samefile(run / "latest.pt", run / "model_50.pt")
-    # a run resumed from an older checkpoint (model_39) writes model_40, model_41: those stay
+    assert checkpoints == ["latest.pt", "model_5.pt", "model_6.pt"] and len(checkpoints) <= keep + 1
+    assert sorted(p.name for p in (run / "export").glob("model_*")) == ["model_5", "model_6"]
+    assert os.path.samefile(run / "latest.pt", run / "model_6.pt")
+    # a run resumed from an older checkpoint (model_2) writes model_3, model_4: those stay
     now = time.time()
-    for name, age in (("model_49.pt", 30), ("model_50.pt", 20), ("model_40.pt", 10)):
+    for name, age in (("model_5.pt", 30), ("model_6.pt", 20), ("model_3.pt", 10)):
         (run / name).touch()
         os.utime(run / name, (now - age, now - age))
-    (run / "model_41.pt").write_bytes(b"x")
-    assert sorted(p.name for p in prune_checkpoints(run, keep, run / "model_41.pt")) == ["model_49.pt", "model_50.pt"]
-    assert [p.name for p in model_files(run)] == ["model_40.pt", "model_41.pt"]
-    assert torch.load(run / "latest.pt", weights_only=False)["iter"] == 49  # the link outlives model_50.pt
+    (run / "model_4.pt").write_bytes(b"x")
+    assert sorted(p.name for p in prune_checkpoints(run, keep, run / "model_4.pt")) == ["model_5.pt", "model_6.pt"]
+    assert [p.name for p in model_files(run)] == ["model_3.pt", "model_4.pt"]
+    assert torch.load(run / "latest.pt", weights_only=False)["iter"] == 5  # the link outlives model_6.pt

@@ -246,13 +246,15 @@ def test_a_resume_file_of_rsl_rl_5_5_loads(tmp_path):
     assert ckpt["iter"] == 2 and ckpt["counters"]["env_steps"] == 3 * 4 * 4
 
 
-CELLS = ["none_state", "link_cbf_state", "joint_cbf_state", "none_fixedcam", "link_cbf_fixedcam",
-         "joint_cbf_fixedcam", "none_gimbal", "link_cbf_gimbal", "joint_cbf_gimbal"]
+CELLS = ["none_state", "link_cbf_fixedcam", "joint_cbf_gimbal"]
+"""Every perception and every barrier once (a Latin square of the 3 × 3 grid: what SAC sees of a
+cell is its observation, set by the perception, and its barrier terms; test_recipe.py trains all
+nine cells with PPO)."""
 
 
 @pytest.mark.parametrize("cell", CELLS)
-def test_every_cell_trains_with_sac_and_its_resume_files_fit(cell, tmp_path):
-    """A CPU smoke run of each grid cell with SAC + AMP (8 worlds, 3 iterations: past the warm-up,
+def test_every_perception_and_barrier_trains_with_sac_and_its_resume_files_fit(cell, tmp_path):
+    """A CPU smoke run of grid cells with SAC + AMP (8 worlds, 3 iterations: past the warm-up,
     so SAC and discriminator updates run), then the compact resume file of the cell at its full
     network sizes (512-256-128 actor and critics, the 1024-512-256 discriminator) for both
     learners: under 5 MiB."""

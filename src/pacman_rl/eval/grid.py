@@ -138,11 +138,10 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     run = functools.partial(_grid_entry, throws=throws, seed=seed, device=device, num_envs=num_envs,
                             rounds=rounds, walk_path=str(walk_path) if walk_path else None, handover=handover)
     if jobs > 1:
-        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_grid_worker_init, initargs=(jobs,)) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=_worker_context(device), initializer=_grid_worker_init,
+                                 initargs=(jobs,)) as pool:
             rows = list(pool.map(run, entries))
     else:
         rows = [run(entry) for entry in entries]
@@ -157,6 +156,25 @@ def run_grid(runs_dir: str | Path, out: str | Path, throws_n: int = 100, seed: i
     (out / "results.md").write_text(results_markdown(rows, throws_n, seed))
     plot_success_vs_observability(rows, out / "success_vs_observability.png")
     return rows
+
+
+WORKER_PRELOAD = ["pacman_rl.eval.grid", "pacman_rl.eval.benchmark"]
+"""What the CPU grid's fork server imports once, before it forks each worker."""
+
+
+def _worker_context(device: str):
+    """The workers' start method. On the CPU a fork server that has imported the evaluation code
+    (torch, Warp, MuJoCo-Warp: about 9 s of a 2-core machine's time per process) forks each
+    worker, which then starts at once; it has run nothing yet, so no thread pool is forked. With
+    a GPU a fresh interpreter per worker (spawn): a process forked after CUDA is touched cannot
+    use it."""
+    import multiprocessing
+
+    if device == "cpu" or (device == "auto" and not torch.cuda.is_available()):
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(WORKER_PRELOAD)
+        return ctx
+    return multiprocessing.get_context("spawn")
 
 
 def _grid_worker_init(jobs: int) -> None:
