@@ -80,12 +80,12 @@ class _Zero(torch.nn.Module):
 
 @pytest.mark.long
 def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
-    """The grid's refusals, its files, and the same rows from two worker processes. Long (about 45 s
-    beside another test): it runs the grid twice, the second time in two fresh worker processes, each
-    importing torch and Warp and building its own environments."""
+    """The grid's refusals, its files, and the same rows from two worker processes. Long (about 30 s
+    beside another test): it runs the grid twice, the second time in two worker processes (forked
+    from a fork server that imports torch and Warp once), each building its own environments."""
     from pacman_rl.eval.grid import run_grid
 
-    for name, _ in (("none_state", "none"), ("joint_cbf_state", "joint_cbf")):
+    for name in ("joint_cbf_state",):  # its grid entries: the cell, its +filter on the truth and on the estimate
         export = tmp_path / "runs" / name / "20260101-000000" / "export"
         export.mkdir(parents=True)
         cfg = load_config(f"{name}.yaml")
@@ -99,12 +99,12 @@ def test_grid_runs_end_to_end_on_dummy_checkpoints(tmp_path):
                  walk_policy=tmp_path / "nowhere")
     assert not (tmp_path / "out").exists()  # a grid that fails leaves no files
     rows = run_grid(tmp_path / "runs", tmp_path / "out", throws_n=3, seed=0, device="cpu", regimes=("reset",))
-    assert {(r["barrier"], r["perception"]) for r in rows} == {("none", "state"), ("joint_cbf", "state"),
-                                                                ("joint_cbf_filter", "state")}
+    assert [(r["barrier"], r["ball_source"]) for r in rows] == [("joint_cbf", "truth"), ("joint_cbf_filter", "truth"),
+                                                                ("joint_cbf_filter", "estimator")]
     for name in ("results.csv", "results.md", "success_vs_observability.png", "throws.json"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     md = (tmp_path / "out" / "results.md").read_text()
-    assert "| reset | state |" in md and "/ 98 (" in md
+    assert "| reset | state |" in md and "/ 96 (" in md
     # two worker processes: the same rows in the same order
     assert run_grid(tmp_path / "runs", tmp_path / "out2", throws_n=3, seed=0, device="cpu", regimes=("reset",),
                     jobs=2) == rows

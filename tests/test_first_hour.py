@@ -113,7 +113,7 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     settings, up to its max_iterations. About 20 s: the interrupted run is a process of its own (a
     real signal), with its own imports and environment."""
     run = tmp_path / "run"
-    sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=6", "train.save_interval=1000",
+    sets = ["env.num_envs=8", "train.ppo.num_steps_per_env=8", "train.max_iterations=3", "train.save_interval=1000",
             "train.actor_hidden_dims=[32]", "train.critic_hidden_dims=[32]", "train.amp.hidden_dims=[32]"]
     proc = subprocess.Popen([*TRAIN, "--config", "link_cbf_state.yaml", "--run-dir", str(run), "--set", *sets],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=QUIET_ENV,
@@ -121,7 +121,7 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     seen = []
     for line in proc.stdout:  # wait until an iteration has finished, then interrupt
         seen.append(line)
-        if line.startswith("iteration 1/6"):
+        if line.startswith("iteration 1/3"):
             proc.send_signal(signal.SIGINT)
             break
     rest, _ = proc.communicate(timeout=300)
@@ -131,7 +131,7 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     match = re.search(r"stopped after iteration (\d+); resume with: (.*)", out)
     assert match and "Traceback" not in out, out[-2000:]
     stopped = int(match.group(1))
-    assert stopped < 6 and match.group(2) == f"pacman-train --resume {run / 'latest.pt'}"
+    assert stopped < 3 and match.group(2) == f"pacman-train --resume {run / 'latest.pt'}"
     assert (run / "latest.pt").is_file() and (run / "resume.pt").is_file() and (run / "config.yaml").is_file()
     saved = torch.load(run / "latest.pt", weights_only=False)
     assert saved["iter"] + 1 == stopped and saved["counters"]["env_steps"] == stopped * 64
@@ -147,7 +147,7 @@ def test_sigint_saves_and_the_printed_command_resumes(tmp_path, capsys):
     assert f"resumed {run / 'latest.pt'}: {stopped} iterations done, {stopped * 64:,} env steps so far" in done.stdout
     assert ", 8 worlds, run directory" in done.stdout and "changed against" not in done.stdout
     final = torch.load(run / "latest.pt", weights_only=False)
-    assert final["iter"] + 1 == 6 and final["counters"]["env_steps"] == 6 * 64
+    assert final["iter"] + 1 == 3 and final["counters"]["env_steps"] == 3 * 64
 
 
 def _cli(*args):

@@ -666,9 +666,9 @@ def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
     with the simulated robot's own view of the scene (mount ``d435i_trained_pose``): the switch,
     deciding from the robot's own eyes (the estimator on the reprojected frame), hands over within
     each throw's flight and takes the robot back after it. The camera (mode 424 × 240 @ 30) gets a frame
-    pair after every other control step, 25 Hz. Long (about 25 s on an idle core): each pair
-    ray-casts the D435i's two 424 × 240 images of the scene and runs the whole camera path through
-    the SDK."""
+    pair after every other control step, 25 Hz; two throws in 3 s. Long (about 11 s on an idle
+    core, 15 s beside another test): each pair ray-casts the D435i's two 424 × 240 images of the
+    scene and runs the whole camera path through the SDK."""
     import mujoco
 
     from pacman_rl.contract import load_policy
@@ -712,9 +712,9 @@ def test_on_the_realsense_path_the_switch_hands_over_at_each_throw_and_back():
     head = HeadCamera(source, meta["depth"], mount)
     backend = Fed(meta, dry_run=True, sim=sim, camera=head)
     loop = DeployLoop(policy, backend, walk, realtime=False)
-    throws, times = seeded_throws(2, 1), [1.0, 3.0]
+    throws, times = seeded_throws(2, 1), [0.5, 1.8]  # each throw's dodge is over in about 0.9 s
     pending, fired, modes = list(enumerate(times)), [], []
-    for step in range(250):
+    for step in range(150):
         while pending and sim.read_state().stamp >= pending[0][1] - 1e-9:
             k, _ = pending.pop(0)
             sim.throw(throws, k)
