@@ -17,6 +17,18 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: item.get_closest_marker("long") is None)
 
 
+def pytest_collection_finish(session):
+    """Once every test module is imported: move what the imports allocated (torch, Warp's kernel
+    objects, sympy, ...: a few million objects) out of the garbage collector's reach
+    (``gc.freeze``). Each full collection then scans only what the tests allocate, not the whole
+    heap again: the ones Python runs on its own during the tests, and the five that pytest runs at
+    the end of each worker (for unraisable exceptions), which took about 4 s of a worker's time."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def cpu_config(num_envs: int = 2, *overrides: str):
     """The base config on the CPU with ``num_envs`` worlds and extra ``key=value`` overrides.
 
