@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
 from pacman_rl.config import load_config
 from pacman_rl.sim.scene import SceneIndex, build_model
+
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # ``-n 2`` on the 2-core machine: one torch thread per worker, not a thread per core in each
+    # of them (the tests' tensors are tiny; two workers of two threads each contend for the cores)
+    torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):
