@@ -98,7 +98,7 @@ class MujocoBackend(RobotBackend):
                  gimbal_aim: str = "oracle", estimator_cfg: EstimatorCfg | None = None,
                  tracker_cfg: TrackerCfg | None = None, occluders: str = "collision"):
         if occluders not in OCCLUDER_GROUPS:
-            raise ValueError(f"occluders {occluders!r}: expected collision or visual")
+            raise ValueError(f"occluders {occluders!r}: expected {' or '.join(OCCLUDER_GROUPS)}")
         if gimbal_aim not in ("oracle", "tracker"):
             raise ValueError(f"gimbal aim {gimbal_aim!r}: expected oracle or tracker")
         if gimbal_aim == "tracker" and not gimbal:

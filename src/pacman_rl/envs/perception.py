@@ -226,11 +226,11 @@ class DepthCamera:
         """The name of this camera's captured launch sequence (one per render context)."""
         k = cfg.supersample
         self.width, self.height = FRAME_W * k, FRAME_H * k
-        other = "visual" if cfg.occluders == "collision" else "collision"
         self.swaps = cfg.randomize and cfg.occluder_swap_fraction > 0
         """Some worlds trace the other occluders (a second render context)."""
         with wp.ScopedDevice(sim.wp_device):
             self.rc = self._context(cfg.occluders)
+            other = next(o for o in OCCLUDER_GROUPS if o != cfg.occluders)
             self.rc_swap = self._context(other) if self.swaps else self.rc
             self._offset = int(self.rc.depth_adr.numpy()[0])
             self._swap_offset = int(self.rc_swap.depth_adr.numpy()[0])
@@ -259,7 +259,7 @@ class DepthCamera:
 
     def _render(self) -> None:
         sim = self.sim
-        for rc in {id(self.rc): self.rc, id(self.rc_swap): self.rc_swap}.values():
+        for rc in (self.rc, self.rc_swap) if self.swaps else (self.rc,):
             mjw.refit_bvh(sim.model, sim.data, rc)
             mjw.render(sim.model, sim.data, rc)
         wp.launch(_mask_ball_depth, dim=(sim.num_worlds, self.width * self.height),

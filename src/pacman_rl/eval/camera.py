@@ -15,6 +15,8 @@ import csv
 import json
 from pathlib import Path
 
+from pacman_rl.sim.scene import OCCLUDER_GROUPS
+
 AXES = {
     "pitch": ("degrees", "the camera pitched up by this (down where negative)"),
     "yaw": ("degrees", "the camera turned left by this about the torso's z"),
@@ -26,8 +28,9 @@ AXES = {
     "occluders": ("", "what of the robot hides the ball: collision (its capsules) or visual (its meshes)"),
 }
 """The perturbation axes of ``--camera-perturb``: unit and meaning."""
-CATEGORIES = {"occluders": ("collision", "visual")}
-"""The axes whose values are names (``env.camera.occluders``), not numbers."""
+CATEGORIES = {"occluders": tuple(OCCLUDER_GROUPS)}
+"""The axes whose values are names (``env.camera.occluders``), not numbers; the first is the
+default."""
 
 
 def _trained(axis: str, meta: dict):
