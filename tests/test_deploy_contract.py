@@ -158,9 +158,16 @@ def test_loop_and_benchmark_switch_the_same_way_on_the_same_states(exports, hand
         weights.append(float(switch.weight[0]))
     loop = DeployLoop(exports["link_cbf_state"], _Replay(poses, live), exports["walk"], realtime=False,
                       handover=handover)
+    dodge_acts, act = [], loop.dodge.act
+    loop.dodge.act = lambda obs: dodge_acts.append(len(loop.stats.modes)) or act(obs)
     for _ in range(n):
         loop.step()
     assert loop.stats.modes == expect and loop.stats.blend == pytest.approx(weights, abs=1e-6)  # numpy: float64
+    # the dodge policy runs on every step but those the walk policy takes alone (walk mode, its weight at 0)
+    before = [float(ModeSwitch(1, 0.02, handover=handover).weight[0])] + weights[:-1]
+    alone = [expect[k] == "walk" and before[k] <= 0.0 for k in range(n)]
+    assert dodge_acts == [k for k in range(n) if not alone[k]] and (handover == "station" or any(alone))
+    assert all(not loop.stats.actions[k].any() for k in range(n) if alone[k])
     first_walk = expect.index("walk", 11)
     assert first_walk == 50 + 25 - 1  # 0.5 s after the ball stopped being live
     if handover == "station":

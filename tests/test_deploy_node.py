@@ -201,6 +201,21 @@ def test_pooling_matches_training_bit_exact_on_a_64x36_frame(meta):
     assert PerceptionNode({**m, "supersample": 1}).factor == 4
 
 
+def test_the_numpy_pooling_and_normalising_equal_trainings_torch_ones():
+    """The node pools one frame with numpy (no torch call per step): the same float32 values as the
+    training env's torch path, ties, far pixels and readings under the near plane included."""
+    rng = np.random.default_rng(3)
+    for factor in (2, 4, 8):
+        for percentile in (0.05, 0.1, 0.5, 1.0):
+            depth = rng.uniform(0.0, 6.0, (3, 9 * factor, 16 * factor)).astype(np.float32)
+            depth[rng.random(depth.shape) < 0.4] = 5.0  # far: many ties in a block
+            depth[rng.random(depth.shape) < 0.05] = 0.05  # under the near plane: no return
+            ours = normalize_depth(pool_low_percentile(depth, factor, percentile), 0.1, 5.0)
+            theirs = normalize_depth(pool_low_percentile(torch.from_numpy(depth), factor, percentile), 0.1, 5.0)
+            assert isinstance(ours, np.ndarray) and ours.dtype == np.float32 and ours.shape == (3, 9, 16)
+            assert np.array_equal(ours, theirs.numpy()), (factor, percentile)
+
+
 # ------------------------------------------------------------------------------- colour segmenter
 
 

@@ -439,12 +439,14 @@ def test_the_one_ball_path_gives_the_batched_estimates():
     """``OneBallEstimator`` (numpy, the deploy loop's) and ``BallEstimator`` (torch, batched) on the
     same frames: the training's depth noise on the bouncing lob (outliers, dropouts, the bounce the
     filter gates out), lost frames, a jump that restarts the track, with drag on: the same
-    estimate, covariance, validity and acceptance at every frame, to 1e-6."""
+    estimate, covariance, validity and acceptance at every frame, to 1e-6. Its sparse input (the
+    raw depth, a wall behind the ball, and the ball's mask: the deploy loop's) gives its dense
+    input's state exactly."""
     from pacman_rl.estimator import OneBallEstimator
 
     cfg = EstimatorCfg(drag=0.065)
     batched = BallEstimator(1, CAMERA, DT, cfg, dtype=torch.float64)
-    one = OneBallEstimator(CAMERA, DT, cfg)
+    one, dense, sparse = (OneBallEstimator(CAMERA, DT, cfg) for _ in range(3))
     cam_pos, cam_rot = _static_camera(1)
     p, _ = bouncing_parabola(45, **TRAJ)
     path = torch.cat([p, p[-1:].expand(12, 3), torch.tensor([[2.5, 0.2, 1.3]] * 6, dtype=torch.float64),
@@ -459,6 +461,14 @@ def test_the_one_ball_path_gives_the_batched_estimates():
             depth[:] = FAR  # the ball gone: the track coasts, then is lost
         e = batched.update(depth, cam_pos, cam_rot)
         one.update(depth[0].numpy(), cam_pos[0].numpy(), cam_rot[0].numpy())
+        mask = (depth[0] < FAR).numpy()
+        raw = np.where(mask, depth[0].numpy(), 3.0).astype(np.float32)  # float32, as a camera gives
+        raw[mask & (np.arange(raw.size).reshape(raw.shape) % 7 == 0)] = np.nan  # mask pixels without a return
+        dense.update(np.where(np.isfinite(raw) & mask, raw, np.inf), cam_pos[0].numpy(), cam_rot[0].numpy())
+        sparse.update(raw, cam_pos[0].numpy(), cam_rot[0].numpy(), mask=mask)
+        assert np.array_equal(sparse.x, dense.x) and np.array_equal(sparse.P, dense.P), k
+        assert (sparse.valid, sparse.measured, sparse.measurement.pixels) == (
+            dense.valid, dense.measured, dense.measurement.pixels), k
         o = one.estimate
         assert bool(e.valid[0]) == bool(o.valid[0]) and bool(e.measured[0]) == bool(o.measured[0]), k
         for a, b in ((e.pos_w, o.pos_w), (e.vel_w, o.vel_w), (e.cov_w, o.cov_w)):

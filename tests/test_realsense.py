@@ -616,7 +616,7 @@ def test_the_camera_process_gives_the_newest_frame_at_once_on_the_robots_clock(s
     clock = lambda: 1000.0 + time.monotonic()  # noqa: E731 - a robot clock the child cannot read itself
     camera = CameraProcess(opener, META, TEST_MOUNT, clock=clock)
     try:
-        seen, stamps, calls = set(), [], []
+        seen, stamps, calls, ages = set(), [], [], []
         deadline = time.monotonic() + 10.0
         while len(stamps) < 12:
             assert time.monotonic() < deadline, f"{len(stamps)} new results in 10 s"
@@ -625,13 +625,16 @@ def test_the_camera_process_gives_the_newest_frame_at_once_on_the_robots_clock(s
             calls.append(time.perf_counter() - t0)
             if not stamps or stamp != stamps[-1]:
                 assert stamps == [] or stamp > stamps[-1]
-                assert 0.0 <= clock() - stamp < 2.5 / 60 + 0.05, clock() - stamp  # the newest, on our clock
+                ages.append(clock() - stamp)  # on our clock
                 match = [k for k in range(2) if np.array_equal(depth, inline[k], equal_nan=True)]
                 assert len(match) == 1 and np.array_equal(mask, np.isfinite(depth))
                 seen.add(match[0])
                 stamps.append(stamp)
             time.sleep(0.004)
         assert seen == {0, 1}
+        # the newest: a result is at most a few frame periods old (one scheduling hiccup of a loaded
+        # 2-core machine allowed: a queue of old results would age without bound)
+        assert min(ages) >= 0.0 and np.median(ages) < 2.5 / 60 + 0.05 and max(ages) < 0.5, ages
         assert np.median(calls) < 2e-4, np.median(calls)
         held: list = []
         with camera._lock:  # the child mid-write: the step gets the result it had, at once

@@ -19,6 +19,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from pacman_rl.config import Config, SimCfg, TrackerCfg, config_to_dict
@@ -94,14 +95,19 @@ def pool_low_percentile(depth: torch.Tensor, factor: int, percentile: float) -> 
     """(N, 9k, 16k) → (N, 9, 16): the ``percentile`` quantile (near side) of each k × k block.
 
     The k-th smallest value with k = ceil(percentile · factor²), at least 1: a ball covering that
-    many pixels of a block survives pooling; fewer stray pixels do not.
+    many pixels of a block survives pooling; fewer stray pixels do not. Torch tensors, or numpy
+    arrays (the deploy node's one frame: the same values, without torch's per-call cost).
     """
     if factor == 1:
         return depth
     n, h, w = depth.shape
+    kth = max(1, math.ceil(percentile * factor * factor))
+    if isinstance(depth, np.ndarray):
+        blocks = depth.reshape(n, h // factor, factor, w // factor, factor).transpose(0, 1, 3, 2, 4)
+        blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
+        return np.partition(blocks, kth - 1, axis=-1)[..., kth - 1]
     blocks = depth.reshape(n, h // factor, factor, w // factor, factor).permute(0, 1, 3, 2, 4)
     blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
-    kth = max(1, math.ceil(percentile * factor * factor))
     return blocks.kthvalue(kth, dim=-1).values
 
 
@@ -109,10 +115,13 @@ def normalize_depth(depth: torch.Tensor, near: float, far: float) -> torch.Tenso
     """(clip(d, near, far) − near) / (far − near): ball pixels < 1, empty pixels exactly 1.
 
     A reading below the near plane is no return (a stereo camera cannot range it): it reads far.
+    Torch tensors, or numpy arrays (the same float32 values).
     """
+    if isinstance(depth, np.ndarray):
+        depth = np.where(depth < near, depth.dtype.type(far), depth)
+        return (np.clip(depth, near, far) - depth.dtype.type(near)) / depth.dtype.type(far - near)
     depth = torch.where(depth < near, torch.full_like(depth, far), depth)
     return (depth.clamp(near, far) - near) / (far - near)
-
 
 
 # ---------------------------------------------------------------------------- the gimbal's aim

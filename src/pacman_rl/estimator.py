@@ -461,13 +461,22 @@ class OneBallEstimator:
         k = (values.size - 1) // 2
         return float(np.partition(values, k)[k])
 
-    def measure(self, depth):
-        """``measure_ball`` of one (H, W) image: (pos_c (3,), cov_c (3, 3), present, pixels)."""
+    def measure(self, depth, mask=None):
+        """``measure_ball`` of one (H, W) image: (pos_c (3,), cov_c (3, 3), present, pixels).
+        ``depth``: the masked depth (inf off the ball); or the raw depth with ``mask`` (H, W) bool,
+        the ball's pixels: the same measurement, reading only those pixels (a real camera's image
+        has tens of thousands, the ball a few hundred)."""
         cfg, cam = self.cfg, self.camera
-        d = np.asarray(depth, dtype=np.float64).reshape(-1)
+        if mask is None:
+            d = np.asarray(depth, dtype=np.float64).reshape(-1)
+            idx = np.arange(d.size)
+        else:
+            idx = np.flatnonzero(np.asarray(mask).reshape(-1))
+            d = np.asarray(depth).reshape(-1)[idx].astype(np.float64)
         with np.errstate(invalid="ignore"):
-            idx = np.flatnonzero(np.isfinite(d) & (d > cfg.near) & (d < cfg.far))
-        rng = d[idx] / self.cos_axis[idx]
+            on = np.flatnonzero(np.isfinite(d) & (d > cfg.near) & (d < cfg.far))
+        idx, d = idx[on], d[on]
+        rng = d / self.cos_axis[idx]
         med = self._lower_median(rng)
         keep = np.abs(rng - med) <= cfg.outlier_gate
         idx, rng = idx[keep], rng[keep]
@@ -521,14 +530,15 @@ class OneBallEstimator:
                 v_new[2] = max(v_new[2], 0.0)
         return np.concatenate([p_new, v_new]), P
 
-    def update(self, depth, cam_pos_w, cam_rot_w, dt: float | None = None) -> None:
+    def update(self, depth, cam_pos_w, cam_rot_w, dt: float | None = None, mask=None) -> None:
         """``BallEstimator.update`` for the one ball: depth (H, W), camera position (3,), rotation
-        (3, 3). The state is in ``x``, ``P``, ``valid`` (numpy); ``estimate`` packs it as the batched
-        class's ``BallEstimate`` (torch: read it only where needed, it costs more than the update)."""
+        (3, 3) (``mask``: see ``measure``). The state is in ``x``, ``P``, ``valid`` (numpy);
+        ``estimate`` packs it as the batched class's ``BallEstimate`` (torch: read it only where
+        needed, it costs more than the update)."""
         cfg = self.cfg
         dt = self.dt if dt is None else dt
         cam_pos_w, cam_rot_w = np.asarray(cam_pos_w, dtype=np.float64), np.asarray(cam_rot_w, dtype=np.float64)
-        pos_c, cov_c, present, count = self.measure(depth)
+        pos_c, cov_c, present, count = self.measure(depth, mask)
         self.measurement = OneMeasurement(pos_c, cov_c, present, count)
         z = cam_pos_w + cam_rot_w @ pos_c
         R = cam_rot_w @ cov_c @ cam_rot_w.T

@@ -30,9 +30,11 @@ def projected_gravity(q):
 
 
 def yaw_of(q: torch.Tensor) -> torch.Tensor:
-    """Heading (rotation about world z) of ``q`` (…, 4) → (…,) rad."""
-    w, x, y, z = q.unbind(-1)
-    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    """Heading (rotation about world z) of ``q`` (…, 4) → (…,) rad: torch tensors, or numpy arrays
+    (one robot's deploy loop)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xp = np if isinstance(q, np.ndarray) else torch
+    return xp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def rotate_yaw_inverse(v: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:

@@ -124,9 +124,8 @@ class EstimatorBallSource:
         """This step's ball state for the policy: ``state`` and the pose source's ``xy`` place the
         camera; ``image`` is this step's camera reading (read here when None)."""
         depth, mask = self._image() if image is None else image[:2]
-        masked = np.where(mask & np.isfinite(depth) & (depth > 0), depth, np.inf)
         cam_pos, cam_rot, pelvis = self.pose(state, xy, gimbal_angle)
-        self.estimator.update(masked, cam_pos, cam_rot)
+        self.estimator.update(depth, cam_pos, cam_rot, mask=mask)  # the mask's pixels with a return
         if self._pelvis_prev is not None:  # one-pole low-pass of the pose's finite difference, 0.1 s
             raw = (pelvis - self._pelvis_prev) / self.dt
             a = self.dt / (self.dt + 0.1)

@@ -52,6 +52,7 @@ class LoopStats:
     targets: list[np.ndarray] = field(default_factory=list)
     observations: list[np.ndarray] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
+    """The dodge policy's action each step (zeros where the walk policy acted alone and it did not run)."""
     modes: list[str] = field(default_factory=list)
     blend: list[float] = field(default_factory=list)
     throws: int = 0
@@ -257,7 +258,10 @@ class DeployLoop:
             self.command = np.asarray(self.commands(xy, yaw, self.home_xy, self.home_yaw), dtype=np.float64)
         build = self.dodge.builder.push if self._started else self.dodge.builder.reset
         obs = build(self._terms(state, self.command, self.dodge, ball), frame)
-        a_dodge = self.dodge.act(obs)
+        # the walk policy alone (its mode, the dodge weight at 0, and the blend only moves it down): the
+        # dodge policy's history goes on, its forward is not needed
+        walk_alone = walking and int(self.switch.mode[0]) == WALK and float(self.switch.weight[0]) <= 0.0
+        a_dodge = np.zeros(len(self.dodge.default)) if walk_alone else self.dodge.act(obs)
         action = a_dodge
         if walking:
             command = self.switch.command(pos, yaw_t, home, home_yaw)[0]

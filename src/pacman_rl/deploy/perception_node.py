@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
 from pacman_rl.contract import FRAME_H, FRAME_W, normalize_depth, pool_low_percentile
 
@@ -185,9 +184,8 @@ class PerceptionNode:
 
     def pool(self, masked_m: np.ndarray) -> np.ndarray:
         """(9k, 16k) masked depth, m → (9, 16) normalised frame, training's functions."""
-        t = torch.from_numpy(np.ascontiguousarray(masked_m, dtype=np.float32)).unsqueeze(0)
-        pooled = pool_low_percentile(t, self.factor, self.percentile)
-        return normalize_depth(pooled, self.near, self.far)[0].numpy()
+        pooled = pool_low_percentile(np.asarray(masked_m, dtype=np.float32)[None], self.factor, self.percentile)
+        return normalize_depth(pooled, self.near, self.far)[0]
 
     def _closing_speed(self, stamp: float, mean_depth: float) -> tuple[float, int]:
         """Append (stamp, mean depth); least-squares −slope over the window and the sample count."""

@@ -15,7 +15,6 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 
 import numpy as np
-import torch
 
 from pacman_rl.deploy.backend import RobotState
 from pacman_rl.rotations import yaw_of
@@ -23,7 +22,7 @@ from pacman_rl.rotations import yaw_of
 
 def yaw_of_quat(quat: np.ndarray) -> float:
     """Heading of one (4,) w x y z quaternion, rad: the training env's ``rotations.yaw_of``."""
-    return float(yaw_of(torch.as_tensor(np.asarray(quat), dtype=torch.float64)))
+    return float(yaw_of(np.asarray(quat, dtype=np.float64)))
 
 
 class PoseSource(ABC):
