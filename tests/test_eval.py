@@ -309,3 +309,9 @@ def test_the_noise_ablation_turns_off_all_but_one_knob_at_a_time():
         assert zeroed == {f for k, fs in knobs.items() if k != name for f in fs}
         load_config("link_cbf_fixedcam.yaml", sets)  # every key exists
     assert cases[-1][2] == ["env.camera.clutter_fraction=0.0"]
+    # --clutter: the other knobs off and the clutter in every world, each variant a real config
+    other = {f for k, fs in knobs.items() if k != "clutter" for f in fs}
+    for name, noise, sets in script["clutter_cases"]()[1:]:
+        cfg = load_config("link_cbf_fixedcam.yaml", sets)
+        assert noise == "train" and cfg.env.camera.clutter_fraction == 1.0, name
+        assert all(getattr(cfg.env.camera, f.split(".")[-1]) == 0 for f in other), name
