@@ -102,13 +102,11 @@ def pool_low_percentile(depth: torch.Tensor, factor: int, percentile: float) -> 
         return depth
     n, h, w = depth.shape
     kth = max(1, math.ceil(percentile * factor * factor))
-    if isinstance(depth, np.ndarray):
-        blocks = depth.reshape(n, h // factor, factor, w // factor, factor).transpose(0, 1, 3, 2, 4)
-        blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
-        return np.partition(blocks, kth - 1, axis=-1)[..., kth - 1]
-    blocks = depth.reshape(n, h // factor, factor, w // factor, factor).permute(0, 1, 3, 2, 4)
+    numpy = isinstance(depth, np.ndarray)
+    blocks = (np.transpose if numpy else torch.permute)(
+        depth.reshape(n, h // factor, factor, w // factor, factor), (0, 1, 3, 2, 4))
     blocks = blocks.reshape(n, h // factor, w // factor, factor * factor)
-    return blocks.kthvalue(kth, dim=-1).values
+    return np.partition(blocks, kth - 1, axis=-1)[..., kth - 1] if numpy else blocks.kthvalue(kth, dim=-1).values
 
 
 def normalize_depth(depth: torch.Tensor, near: float, far: float) -> torch.Tensor:

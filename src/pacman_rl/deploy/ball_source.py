@@ -108,8 +108,8 @@ class EstimatorBallSource:
     def warm_up(self) -> None:
         """Run the estimator's first calls (allocation, first-call costs) at start, then forget."""
         empty = np.full((self.camera_model.height, self.camera_model.width), math.inf)
-        for _ in range(3):
-            self.estimator.update(empty, np.zeros(3), np.eye(3))
+        for _ in range(3):  # the path ``update`` takes: the raw depth with the ball's mask
+            self.estimator.update(empty, np.zeros(3), np.eye(3), mask=empty < 0)
         self.estimator.reset()
 
     def reset(self, home_xy=(0.0, 0.0)) -> None:
